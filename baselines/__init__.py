@@ -1,0 +1,1 @@
+"""Baseline fusion policies (NoFusion, LateFusion, IntermediateFusion, CoAlign); see DESIGN.md."""

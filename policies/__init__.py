@@ -1,0 +1,1 @@
+"""Fusion policies: the FusionPolicy protocol, HyDRA and learned routers; see DESIGN.md."""

@@ -1,0 +1,27 @@
+"""The README's two Quickstart commands stay first, and CI runs exactly the test command."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _quickstart_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    return [block.strip() for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S)][:2]
+
+
+def test_readme_has_two_one_line_commands_at_top():
+    commands = _quickstart_commands()
+    assert len(commands) == 2
+    assert all("\n" not in c for c in commands), "each Quickstart command must be one copy-paste line"
+    main_job, tests = commands
+    assert "pip install" in main_job and "hydra-env" in main_job
+    assert "pip install" in tests and "pytest" in tests
+
+
+def test_ci_runs_the_readme_test_command():
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert _quickstart_commands()[1] in ci
