@@ -1,5 +1,6 @@
 """Geometry: SE(2)/SE(3) transforms, box corners, rotated BEV / 3D IoU and rotated NMS."""
 
+from hydra_env.geometry.iou import bev_intersection_area, bev_iou, box_corners_bev, iou_3d, nms_bev
 from hydra_env.geometry.transforms import (
     matrix_to_se2,
     se2_compose,
@@ -16,6 +17,11 @@ from hydra_env.geometry.transforms import (
 )
 
 __all__ = [
+    "bev_intersection_area",
+    "bev_iou",
+    "box_corners_bev",
+    "iou_3d",
+    "nms_bev",
     "matrix_to_se2",
     "se2_compose",
     "se2_inverse",
