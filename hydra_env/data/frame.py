@@ -1,0 +1,120 @@
+"""`Frame`: one timestamp of a sequence — world truth plus every candidate agent's LiDAR scans.
+
+Frames are what the environment serves: object boxes in the world frame (clean, for ground truth),
+each agent's true SE(2) sensor pose, and per sensor domain one point cloud per agent in that
+agent's sensor frame, with the id of what each return hit (so visibility and the GT rule of
+DESIGN.md follow from the scans).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from hydra_env.geometry.transforms import se2_transform_points
+from hydra_env.world.lidar import GROUND_ID, LidarScan
+
+__all__ = ["Frame", "FrameSource", "GROUND_ID"]
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """World truth and all agents' scans at one timestamp of one sequence (index 0 agent = ego)."""
+
+    sequence: int
+    index: int
+    timestamp: float
+    object_ids: np.ndarray  # (N,) int64
+    object_labels: np.ndarray  # (N,) int64: 0 vehicle, 1 pedestrian, 2 truck
+    object_boxes: np.ndarray  # (N, 7) float64, world frame
+    clutter_ids: np.ndarray  # (C,) int64: static non-object geometry (walls, poles, vegetation)
+    clutter_boxes: np.ndarray  # (C, 7) float64, world frame
+    agent_ids: np.ndarray  # (A,) int64 world entity ids of candidate collaborators
+    agent_types: np.ndarray  # (A,) str: "cav" or "rsu"
+    agent_poses: np.ndarray  # (A, 3) float64 true SE(2) world pose of each agent's LiDAR
+    agent_sensor_heights: np.ndarray  # (A,) float64 metres above ground
+    scans: Mapping[str, tuple[LidarScan, ...]] = field(default_factory=dict)  # domain -> per agent
+
+    def __post_init__(self) -> None:
+        n, a = len(self.object_ids), len(self.agent_ids)
+        checks = {
+            "object_labels": (self.object_labels.shape, (n,)),
+            "object_boxes": (self.object_boxes.shape, (n, 7)),
+            "clutter_boxes": (self.clutter_boxes.shape, (len(self.clutter_ids), 7)),
+            "agent_types": (self.agent_types.shape, (a,)),
+            "agent_poses": (self.agent_poses.shape, (a, 3)),
+            "agent_sensor_heights": (self.agent_sensor_heights.shape, (a,)),
+        }
+        for name, (got, want) in checks.items():
+            if got != want:
+                raise ValueError(f"Frame.{name} must have shape {want}; got {got}")
+        for domain, scans in self.scans.items():
+            if len(scans) != a:
+                raise ValueError(f"Frame.scans[{domain!r}] must hold one scan per agent ({a}); got {len(scans)}")
+
+    @property
+    def num_agents(self) -> int:
+        return int(len(self.agent_ids))
+
+    @property
+    def num_objects(self) -> int:
+        return int(len(self.object_ids))
+
+    @property
+    def domains(self) -> tuple[str, ...]:
+        return tuple(self.scans)
+
+    def agent_index(self, agent_id: int) -> int:
+        """Position of world entity ``agent_id`` in this frame's agent arrays."""
+        hits = np.flatnonzero(self.agent_ids == agent_id)
+        if hits.size == 0:
+            raise KeyError(f"agent id {agent_id} is not in frame {self.sequence}/{self.index}; "
+                           f"agents: {self.agent_ids.tolist()}")
+        return int(hits[0])
+
+    def scan(self, agent: int, domain: str) -> LidarScan:
+        """Scan of the agent at index ``agent`` in sensor ``domain``."""
+        if domain not in self.scans:
+            raise KeyError(f"domain {domain!r} not scanned in this frame; available: {list(self.scans)}")
+        if not 0 <= agent < self.num_agents:
+            raise IndexError(f"agent index {agent} out of range for {self.num_agents} agents")
+        return self.scans[domain][agent]
+
+    def object_point_counts(self, agents: Iterable[int], domain: str | Mapping[int, str]) -> np.ndarray:
+        """``(N,)`` LiDAR returns on each object summed over the given agent indices.
+
+        ``domain`` is one domain for all, or a mapping agent index -> domain (agents differ in
+        sensors). This is what the GT rule (hit by >= ``min_gt_points`` points) is evaluated on.
+        """
+        hit = [self.scan(a, domain if isinstance(domain, str) else domain[a]).hit_ids for a in agents]
+        ids = np.concatenate(hit) if hit else np.zeros(0, dtype=np.int64)
+        order = np.argsort(self.object_ids, kind="stable")
+        sorted_ids = self.object_ids[order]
+        pos = np.searchsorted(sorted_ids, ids)
+        valid = pos < len(sorted_ids)
+        valid[valid] = sorted_ids[pos[valid]] == ids[valid]
+        counts = np.zeros(self.num_objects, dtype=np.int64)
+        counts[order] = np.bincount(pos[valid], minlength=len(sorted_ids))
+        return counts
+
+    def world_points(self, agent: int, domain: str) -> np.ndarray:
+        """The agent's points mapped to the world frame with its true pose, ``(N, 4)`` float64."""
+        out = se2_transform_points(self.agent_poses[agent], self.scan(agent, domain).points)
+        out[:, 2] += self.agent_sensor_heights[agent]
+        return out
+
+
+class FrameSource(Protocol):
+    """What the environment reads frames from: the generator-backed or the on-disk dataset."""
+
+    @property
+    def num_sequences(self) -> int: ...
+
+    @property
+    def num_frames(self) -> int: ...
+
+    def frame(self, sequence: int, index: int) -> Frame: ...
+
+    def sequence(self, sequence: int) -> Iterator[Frame]: ...

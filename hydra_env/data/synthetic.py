@@ -1,0 +1,181 @@
+"""`SyntheticDataset`: the embedded default dataset — scenarios from the generator, scanned by LiDAR.
+
+Every frame is a pure function of ``(config, sequence index, frame index)``: the scenario of a
+sequence is seeded from ``(seed, sequence)`` and every scan from ``(seed, sequence, frame, agent,
+domain)`` through ``numpy.random.SeedSequence``, so frames are identical across runs, processes
+and access orders, and adding a domain never changes the scans of another.
+"""
+
+from __future__ import annotations
+
+import os
+import zlib
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, replace
+from functools import lru_cache
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from hydra_env.data.frame import Frame
+from hydra_env.world.domains import get_domain
+from hydra_env.world.lidar import LidarScan, cast_scan
+from hydra_env.world.roads import RoadLayout
+from hydra_env.world.scenario import Scenario, ScenarioConfig, ScenarioGenerator
+
+if TYPE_CHECKING:
+    from hydra_env.data.storage import DiskDataset
+
+__all__ = ["DatasetConfig", "SyntheticDataset"]
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What to generate: how many sequences of how many frames, from which seed, in which domains."""
+
+    seed: int = 0
+    num_sequences: int = 4
+    num_frames: int = 50
+    domains: tuple[str, ...] = ("d0",)
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ValueError(f"DatasetConfig.seed must be a non-negative int; got {self.seed!r}")
+        if self.num_sequences < 1:
+            raise ValueError(f"DatasetConfig.num_sequences must be >= 1; got {self.num_sequences}")
+        if self.num_frames < 1:
+            raise ValueError(f"DatasetConfig.num_frames must be >= 1; got {self.num_frames}")
+        if not self.domains or len(set(self.domains)) != len(self.domains):
+            raise ValueError(f"DatasetConfig.domains must be non-empty and unique; got {self.domains!r}")
+        for d in self.domains:
+            get_domain(d)  # raises, listing the valid names
+        if self.scenario.num_frames != self.num_frames:  # the dataset's length governs the scenarios'
+            object.__setattr__(self, "scenario", replace(self.scenario, num_frames=self.num_frames))
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain-JSON form (round-trips through :meth:`from_json`)."""
+        out = asdict(self)
+        out["domains"] = list(self.domains)
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> DatasetConfig:
+        data = dict(data)
+        scenario = ScenarioConfig(**{k: _tuples(v) for k, v in data.pop("scenario").items()})
+        return cls(scenario=scenario, **{k: _tuples(v) for k, v in data.items()})
+
+
+def _tuples(value: Any) -> Any:
+    """JSON lists back to tuples (frozen dataclass fields are tuples)."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
+def _domain_key(domain: str) -> int:
+    """Stable integer for a domain name (``hash`` is salted per process; crc32 is not)."""
+    return zlib.crc32(domain.encode("utf-8"))
+
+
+class SyntheticDataset:
+    """Sequences of :class:`Frame` generated on demand (the last few scenarios are cached)."""
+
+    def __init__(self, config: DatasetConfig | None = None, **overrides: Any) -> None:
+        self.config = replace(config or DatasetConfig(), **overrides)
+        self._generator = ScenarioGenerator(self.config.scenario)
+        self._scenario = lru_cache(maxsize=4)(self._make_scenario)
+
+    # -- sizes -------------------------------------------------------------------------------
+    @property
+    def num_sequences(self) -> int:
+        return self.config.num_sequences
+
+    @property
+    def num_frames(self) -> int:
+        return self.config.num_frames
+
+    def __len__(self) -> int:
+        return self.num_sequences * self.num_frames
+
+    # -- access ------------------------------------------------------------------------------
+    def scenario_seed(self, sequence: int) -> int:
+        """The integer seed the scenario generator receives for ``sequence``."""
+        self._check_sequence(sequence)
+        return int(np.random.SeedSequence([self.config.seed, sequence]).generate_state(1, dtype=np.uint32)[0])
+
+    def scenario(self, sequence: int) -> Scenario:
+        """World truth of a whole sequence (road layout, trajectories, clutter, agents)."""
+        self._check_sequence(sequence)
+        return self._scenario(sequence)
+
+    def layout(self, sequence: int) -> RoadLayout:
+        """Road layout of ``sequence`` (what :func:`hydra_env.data.render.render_frame` draws)."""
+        return self.scenario(sequence).layout
+
+    def frame(self, sequence: int, index: int) -> Frame:
+        """Frame ``index`` of ``sequence``, with every agent scanned in every configured domain."""
+        self._check_sequence(sequence)
+        if not 0 <= index < self.num_frames:
+            raise IndexError(f"frame index {index} out of range [0, {self.num_frames}) of sequence {sequence}")
+        sc = self.scenario(sequence)
+        scene = sc.boxes_at(index)
+        scans: dict[str, tuple[LidarScan, ...]] = {}
+        for domain in self.config.domains:
+            spec = get_domain(domain)
+            per_agent = []
+            for a in range(sc.num_agents):
+                x, y, yaw = sc.agent_poses[index, a]
+                rng = np.random.default_rng([self.config.seed, sequence, index, a, _domain_key(domain)])
+                own = sc.agent_object_index[a]
+                exclude = sc.object_ids[own : own + 1] if own >= 0 else np.zeros(0, dtype=np.int64)
+                per_agent.append(
+                    cast_scan(
+                        spec,
+                        np.array([x, y, sc.agent_sensor_heights[a], yaw]),
+                        scene.boxes,
+                        scene.ids,
+                        rng,
+                        reflectivity=scene.reflectivity,
+                        exclude_ids=exclude,
+                    )
+                )
+            scans[domain] = tuple(per_agent)
+        return Frame(
+            sequence=sequence,
+            index=index,
+            timestamp=round(index * sc.dt, 9),
+            object_ids=sc.object_ids.copy(),
+            object_labels=sc.object_labels.copy(),
+            object_boxes=sc.object_boxes[index].copy(),
+            clutter_ids=sc.clutter_ids.copy(),
+            clutter_boxes=sc.clutter_boxes.copy(),
+            agent_ids=sc.agent_ids.copy(),
+            agent_types=np.asarray(sc.agent_types).astype(str),
+            agent_poses=sc.agent_poses[index].copy(),
+            agent_sensor_heights=sc.agent_sensor_heights.astype(np.float64),
+            scans=scans,
+        )
+
+    def sequence(self, sequence: int) -> Iterator[Frame]:
+        """Frames of one sequence in time order."""
+        for t in range(self.num_frames):
+            yield self.frame(sequence, t)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for s in range(self.num_sequences):
+            yield from self.sequence(s)
+
+    # -- disk --------------------------------------------------------------------------------
+    @classmethod
+    def from_disk(cls, root: str | os.PathLike[str]) -> DiskDataset:
+        """Serve a dataset written by :func:`hydra_env.data.storage.write_dataset` (lazy loading)."""
+        from hydra_env.data.storage import DiskDataset  # storage imports this module
+
+        return DiskDataset(root)
+
+    # -- internals ---------------------------------------------------------------------------
+    def _check_sequence(self, sequence: int) -> None:
+        if not 0 <= sequence < self.num_sequences:
+            raise IndexError(f"sequence {sequence} out of range [0, {self.num_sequences})")
+
+    def _make_scenario(self, sequence: int) -> Scenario:
+        return self._generator.generate(self.scenario_seed(sequence))

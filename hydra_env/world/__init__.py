@@ -1,0 +1,1 @@
+"""Synthetic world: road layouts, traffic and clutter, LiDAR ray casting, sensor domains."""
