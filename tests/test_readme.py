@@ -25,3 +25,16 @@ def test_readme_has_two_one_line_commands_at_top():
 def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert _quickstart_commands()[1] in ci
+
+
+def test_readme_python_tour_runs():
+    """The README's Python snippets run top to bottom in one namespace (a tour that works)."""
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) >= 3
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - our own docs
+    acc = namespace["acc"]
+    assert acc.ap(0.5, "vehicle") == 1.0 and acc.ap(0.7, "vehicle") == 0.0
+    assert namespace["frame"].object_boxes.shape[1] == 7

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Protocol
+from abc import ABC, abstractmethod
+from typing import Any
 
 import numpy as np
 
 from hydra_env.geometry.transforms import se2_transform_points
 from hydra_env.world.lidar import GROUND_ID, LidarScan
+from hydra_env.world.roads import RoadLayout
 
 __all__ = ["Frame", "FrameSource", "GROUND_ID"]
 
@@ -106,15 +108,49 @@ class Frame:
         return out
 
 
-class FrameSource(Protocol):
-    """What the environment reads frames from: the generator-backed or the on-disk dataset."""
+class FrameSource(ABC):
+    """Where the environment reads frames from: the generator-backed or the on-disk dataset.
+
+    Subclasses provide ``config`` (a ``DatasetConfig``), :meth:`frame` and :meth:`layout`; sizes,
+    bounds checks and iteration are shared here.
+    """
+
+    config: Any  # DatasetConfig (not imported here: the dataset modules import this one)
+
+    @abstractmethod
+    def frame(self, sequence: int, index: int) -> Frame:
+        """Frame ``index`` of ``sequence``."""
+
+    @abstractmethod
+    def layout(self, sequence: int) -> RoadLayout:
+        """Road layout of ``sequence`` (what :func:`hydra_env.data.render.render_frame` draws)."""
 
     @property
-    def num_sequences(self) -> int: ...
+    def num_sequences(self) -> int:
+        return int(self.config.num_sequences)
 
     @property
-    def num_frames(self) -> int: ...
+    def num_frames(self) -> int:
+        return int(self.config.num_frames)
 
-    def frame(self, sequence: int, index: int) -> Frame: ...
+    def __len__(self) -> int:
+        return self.num_sequences * self.num_frames
 
-    def sequence(self, sequence: int) -> Iterator[Frame]: ...
+    def sequence(self, sequence: int) -> Iterator[Frame]:
+        """Frames of one sequence in time order."""
+        self._check_sequence(sequence)
+        for t in range(self.num_frames):
+            yield self.frame(sequence, t)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for s in range(self.num_sequences):
+            yield from self.sequence(s)
+
+    def _check_sequence(self, sequence: int) -> None:
+        if not 0 <= sequence < self.num_sequences:
+            raise IndexError(f"sequence {sequence} out of range [0, {self.num_sequences})")
+
+    def _check_index(self, sequence: int, index: int) -> None:
+        self._check_sequence(sequence)
+        if not 0 <= index < self.num_frames:
+            raise IndexError(f"frame index {index} out of range [0, {self.num_frames}) of sequence {sequence}")

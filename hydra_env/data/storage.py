@@ -16,14 +16,13 @@ import hashlib
 import io
 import json
 import os
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from hydra_env.data.frame import Frame
+from hydra_env.data.frame import Frame, FrameSource
 from hydra_env.data.synthetic import DatasetConfig, SyntheticDataset
 from hydra_env.world.lidar import LidarScan
 from hydra_env.world.roads import RoadLayout
@@ -149,7 +148,7 @@ def write_dataset(dataset: SyntheticDataset, out_dir: str | os.PathLike[str], pr
     return index_path
 
 
-class DiskDataset:
+class DiskDataset(FrameSource):
     """A dataset written by :func:`write_dataset`, served lazily with the SyntheticDataset interface."""
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
@@ -175,29 +174,16 @@ class DiskDataset:
         if len(self._sequences) != self.config.num_sequences or lengths != {self.config.num_frames}:
             raise DatasetFileError(f"dataset index lists other sizes than its config: {index_path}")
 
-    @property
-    def num_sequences(self) -> int:
-        return self.config.num_sequences
-
-    @property
-    def num_frames(self) -> int:
-        return self.config.num_frames
-
-    def __len__(self) -> int:
-        return self.num_sequences * self.num_frames
-
     def scenario_seed(self, sequence: int) -> int:
         return int(self._entry(sequence)["scenario_seed"])
 
     def layout(self, sequence: int) -> RoadLayout:
-        """The road layout of ``sequence`` (what :func:`hydra_env.data.render.render_frame` draws)."""
         ref = self._entry(sequence)["layout"]
         return RoadLayout.from_arrays(_load_npz(self.root / ref["file"], ref["sha256"]))
 
     def frame(self, sequence: int, index: int) -> Frame:
+        self._check_index(sequence, index)
         frames = self._entry(sequence)["frames"]
-        if not 0 <= index < len(frames):
-            raise IndexError(f"frame index {index} out of range [0, {len(frames)}) of sequence {sequence}")
         path = self.root / frames[index]["file"]
         arrays = _load_npz(path, frames[index]["sha256"])
         try:
@@ -205,15 +191,6 @@ class DiskDataset:
         except (KeyError, ValueError) as exc:
             raise DatasetFileError(f"dataset file holds no valid frame ({exc!r}): {path}") from exc
 
-    def sequence(self, sequence: int) -> Iterator[Frame]:
-        for t in range(self.num_frames):
-            yield self.frame(sequence, t)
-
-    def __iter__(self) -> Iterator[Frame]:
-        for s in range(self.num_sequences):
-            yield from self.sequence(s)
-
     def _entry(self, sequence: int) -> dict[str, Any]:
-        if not 0 <= sequence < self.num_sequences:
-            raise IndexError(f"sequence {sequence} out of range [0, {self.num_sequences})")
+        self._check_sequence(sequence)
         return self._sequences[sequence]

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import os
 import zlib
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hydra_env.data.frame import Frame
+from hydra_env.data.frame import Frame, FrameSource
 from hydra_env.world.domains import get_domain
 from hydra_env.world.lidar import LidarScan, cast_scan
 from hydra_env.world.roads import RoadLayout
@@ -76,25 +75,13 @@ def _domain_key(domain: str) -> int:
     return zlib.crc32(domain.encode("utf-8"))
 
 
-class SyntheticDataset:
+class SyntheticDataset(FrameSource):
     """Sequences of :class:`Frame` generated on demand (the last few scenarios are cached)."""
 
     def __init__(self, config: DatasetConfig | None = None, **overrides: Any) -> None:
         self.config = replace(config or DatasetConfig(), **overrides)
         self._generator = ScenarioGenerator(self.config.scenario)
         self._scenario = lru_cache(maxsize=4)(self._make_scenario)
-
-    # -- sizes -------------------------------------------------------------------------------
-    @property
-    def num_sequences(self) -> int:
-        return self.config.num_sequences
-
-    @property
-    def num_frames(self) -> int:
-        return self.config.num_frames
-
-    def __len__(self) -> int:
-        return self.num_sequences * self.num_frames
 
     # -- access ------------------------------------------------------------------------------
     def scenario_seed(self, sequence: int) -> int:
@@ -108,14 +95,11 @@ class SyntheticDataset:
         return self._scenario(sequence)
 
     def layout(self, sequence: int) -> RoadLayout:
-        """Road layout of ``sequence`` (what :func:`hydra_env.data.render.render_frame` draws)."""
         return self.scenario(sequence).layout
 
     def frame(self, sequence: int, index: int) -> Frame:
         """Frame ``index`` of ``sequence``, with every agent scanned in every configured domain."""
-        self._check_sequence(sequence)
-        if not 0 <= index < self.num_frames:
-            raise IndexError(f"frame index {index} out of range [0, {self.num_frames}) of sequence {sequence}")
+        self._check_index(sequence, index)
         sc = self.scenario(sequence)
         scene = sc.boxes_at(index)
         scans: dict[str, tuple[LidarScan, ...]] = {}
@@ -155,15 +139,6 @@ class SyntheticDataset:
             scans=scans,
         )
 
-    def sequence(self, sequence: int) -> Iterator[Frame]:
-        """Frames of one sequence in time order."""
-        for t in range(self.num_frames):
-            yield self.frame(sequence, t)
-
-    def __iter__(self) -> Iterator[Frame]:
-        for s in range(self.num_sequences):
-            yield from self.sequence(s)
-
     # -- disk --------------------------------------------------------------------------------
     @classmethod
     def from_disk(cls, root: str | os.PathLike[str]) -> DiskDataset:
@@ -173,9 +148,5 @@ class SyntheticDataset:
         return DiskDataset(root)
 
     # -- internals ---------------------------------------------------------------------------
-    def _check_sequence(self, sequence: int) -> None:
-        if not 0 <= sequence < self.num_sequences:
-            raise IndexError(f"sequence {sequence} out of range [0, {self.num_sequences})")
-
     def _make_scenario(self, sequence: int) -> Scenario:
         return self._generator.generate(self.scenario_seed(sequence))
