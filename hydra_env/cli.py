@@ -66,6 +66,62 @@ def _cmd_show_frame(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_config(args: argparse.Namespace, arch: str, domain: str, seed: int, name: str = ""):  # noqa: ANN202
+    from hydra_env.perception.train import TrainConfig
+
+    return TrainConfig(arch=arch, domain=domain, seed=seed, steps=args.steps, batch_size=args.batch_size,
+                       train_sequences=args.train_sequences, out_dir=str(args.out_dir), name=name)
+
+
+def _train_and_save(config, args: argparse.Namespace, command: str) -> None:  # noqa: ANN001
+    from hydra_env.perception import zoo
+    from hydra_env.perception.train import train_detector
+
+    model, table, run = train_detector(config, resume=not args.no_resume, progress=not args.quiet)
+    print(f"{config.run_name}: validation (held-out split)\n{table}")
+    if args.save_to_zoo:
+        meta = zoo.save(model, table.as_dict(), command, root=args.zoo_dir)
+        print(f"saved {config.run_name} to the zoo ({meta.num_parameters} parameters, sha256 {meta.sha256[:12]})")
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    abbrev = {"pointpillars": "pp"}.get(args.arch, args.arch)
+    name = args.name or f"{abbrev}-{args.domain}-s{args.seed}"
+    command = (f"hydra-env train --arch {args.arch} --domain {args.domain} --seed {args.seed} --steps {args.steps} "
+               f"--batch-size {args.batch_size} --train-sequences {args.train_sequences}")
+    _train_and_save(_train_config(args, args.arch, args.domain, args.seed, name), args, command)
+    return 0
+
+
+def _cmd_train_zoo(args: argparse.Namespace) -> int:
+    from hydra_env.perception.zoo import ZOO_SPECS
+
+    names = args.only or list(ZOO_SPECS)
+    unknown = [n for n in names if n not in ZOO_SPECS]
+    if unknown:
+        raise ValueError(f"unknown zoo model(s) {unknown}; valid: {list(ZOO_SPECS)}")
+    for name in names:
+        spec = ZOO_SPECS[name]
+        command = (f"hydra-env train --arch {spec.arch} --domain {spec.domain} --seed {spec.seed} --steps {args.steps} "
+                   f"--batch-size {args.batch_size} --train-sequences {args.train_sequences} --save-to-zoo")
+        _train_and_save(_train_config(args, spec.arch, spec.domain, spec.seed, name), args, command)
+    return 0
+
+
+def _add_training_options(p: argparse.ArgumentParser) -> None:
+    from hydra_env.perception.train import TrainConfig
+
+    d = TrainConfig()
+    p.add_argument("--steps", type=_positive_int, default=d.steps, help=f"optimizer steps (default {d.steps})")
+    p.add_argument("--batch-size", type=_positive_int, default=d.batch_size, help=f"batch size (default {d.batch_size})")
+    p.add_argument("--train-sequences", type=_positive_int, default=d.train_sequences,
+                   help=f"sequences of the training split (default {d.train_sequences})")
+    p.add_argument("--out-dir", type=Path, default=Path(d.out_dir), help="folder for runs: checkpoints, log.jsonl")
+    p.add_argument("--no-resume", action="store_true", help="start over even if the run has a checkpoint")
+    p.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder to save into (default: the package's)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hydra-env`` (exposed for tests and docs)."""
     parser = argparse.ArgumentParser(
@@ -103,6 +159,29 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--extent", type=float, default=60.0, help="half-width of the view around the ego, metres")
     show.add_argument("--out", type=Path, default=Path("frame.png"), help="PNG path (default frame.png)")
     show.set_defaults(func=_cmd_show_frame)
+
+    train = sub.add_parser(
+        "train",
+        help="train one single-agent detector on the synthetic world",
+        description="Train a detector (resumable; progress bar; log.jsonl with losses and validation AP on a "
+        "held-out split). --save-to-zoo writes safetensors + JSON card into the model zoo.",
+    )
+    train.add_argument("--arch", choices=("pointpillars", "second", "voxelnet"), default="pointpillars")
+    train.add_argument("--domain", type=lambda t: _domains(t)[0], default="d0", help="sensor domain (default d0)")
+    train.add_argument("--seed", type=_non_negative_int, default=0, help="training seed (default 0)")
+    train.add_argument("--name", default="", help="run / model name (default e.g. pp-d0-s0)")
+    train.add_argument("--save-to-zoo", action="store_true", help="save the trained model into the zoo")
+    _add_training_options(train)
+    train.set_defaults(func=_cmd_train)
+
+    train_zoo = sub.add_parser(
+        "train-zoo",
+        help="train every model of the zoo from scratch and save it",
+        description="Reproduce the shipped model zoo: trains each model of ZOO_SPECS and saves it to the zoo.",
+    )
+    train_zoo.add_argument("--only", nargs="+", default=None, help="train only these zoo names")
+    _add_training_options(train_zoo)
+    train_zoo.set_defaults(func=_cmd_train_zoo, save_to_zoo=True)
     return parser
 
 
