@@ -20,6 +20,7 @@ from hydra_env.data.frame import Frame, FrameSource
 from hydra_env.world.domains import get_domain
 from hydra_env.world.lidar import LidarScan, cast_scan
 from hydra_env.world.roads import RoadLayout
+from hydra_env.world.shapes import object_parts
 from hydra_env.world.scenario import Scenario, ScenarioConfig, ScenarioGenerator
 
 if TYPE_CHECKING:
@@ -102,6 +103,8 @@ class SyntheticDataset(FrameSource):
         self._check_index(sequence, index)
         sc = self.scenario(sequence)
         scene = sc.boxes_at(index)
+        parts, owner = object_parts(scene.boxes, scene.labels)  # two-box vehicles: front != back
+        part_ids, part_reflectivity = scene.ids[owner], scene.reflectivity[owner]
         scans: dict[str, tuple[LidarScan, ...]] = {}
         for domain in self.config.domains:
             spec = get_domain(domain)
@@ -115,10 +118,10 @@ class SyntheticDataset(FrameSource):
                     cast_scan(
                         spec,
                         np.array([x, y, sc.agent_sensor_heights[a], yaw]),
-                        scene.boxes,
-                        scene.ids,
+                        parts,
+                        part_ids,
                         rng,
-                        reflectivity=scene.reflectivity,
+                        reflectivity=part_reflectivity,
                         exclude_ids=exclude,
                     )
                 )
