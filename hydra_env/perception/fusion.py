@@ -1,0 +1,367 @@
+"""HEAL-style pyramid fusion (Lu et al., ICLR 2024), scaled down to run on a CPU.
+
+Stage 1 of HyDRA fuses the ego's BEV map with the maps of the agents routed to intermediate
+fusion, all already warped into the ego frame (:func:`hydra_env.perception.warp.warp_to_ego`):
+
+1. a small pyramid backbone runs on every agent's map: scale 0 is the map itself (stride 1),
+   each further scale (strides 2 and 4 by default) 2x2 average pooling, a 1x1 conv where the
+   channels grow, and a depthwise-separable residual block;
+2. at each scale a 1x1 conv gives every agent a per-pixel foreground-confidence logit; the
+   agents' features at that scale are summed with weights ``softmax_agents(sigmoid(logit))``
+   (HEAL's choice, which keeps any agent's weight within a factor ``e`` of another's) or, with
+   ``weighting="logit"``, ``softmax_agents(logit)``; pixels where an agent's warped map is invalid
+   get weight exactly zero;
+3. the fused scales are upsampled back to stride 1 (bilinear), concatenated and shrunk by a 1x1
+   conv + BN + ReLU to ``in_channels`` channels, so the fused map has the ego encoder's shape and
+   the ego's single-agent head design applies to it.
+
+The confidence logits are supervised with :func:`foreground_loss` (HEAL's occupancy loss: focal
+loss on max-pooled foreground targets, scale weights 0.4, 0.2, 0.1).
+
+Departures from HEAL, for a CPU budget of ~15 ms for 1 ego + 3 collaborators at 120 x 120 with
+2 threads (``benchmarks/bench_fusion.py``):
+
+- depthwise-separable blocks instead of ResNeXt layers, one per coarse scale and none at stride 1
+  by default, and 2x2 average pooling instead of strided convs: on full-resolution NCHW maps of 4
+  agents a depthwise conv alone costs about as much as the whole default net;
+- no normalisation inside the pyramid (conv biases, He init), so an agent's pyramid features never
+  depend on which other agents are in the batch, in training as well as in eval; the only BN is
+  on the fused output;
+- the concat + 1x1 shrink is evaluated top-down (``t = W_s f_s + up(t)``, see
+  :meth:`PyramidFusion.decode`), which upsamples one ``C_out``-channel map per step instead of
+  every scale's channels.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Literal, NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hydra_env.perception.grid import BEVGrid
+
+__all__ = [
+    "Conv1x1",
+    "FusionOutput",
+    "PyramidFusion",
+    "SCALE_WEIGHTS",
+    "foreground_loss",
+    "masked_agent_softmax",
+    "sigmoid_focal_loss",
+    "weighted_agent_sum",
+]
+
+SCALE_WEIGHTS: tuple[float, ...] = (0.4, 0.2, 0.1)
+"""HEAL's weights of the occupancy loss at strides 1, 2, 4."""
+
+_MASKED_LOGIT = -1e9  # finite, so an all-masked pixel gives zero weights (not NaN) and finite gradients
+
+
+class FusionOutput(NamedTuple):
+    """``fused (B, C_out, H, W)``; ``logits[s]`` ``(sum N_b, 1, H / stride_s, W / stride_s)``, the
+    per-agent confidence logits at scale ``s``, agents of all samples concatenated in input order."""
+
+    fused: torch.Tensor
+    logits: list[torch.Tensor]
+
+
+class Conv1x1(nn.Conv2d):
+    """A 1x1 ``nn.Conv2d`` (same parameters and state dict) evaluated as one batched matmul.
+
+    On CPU, oneDNN handles thin 1x1 convs badly: the 64 -> 1 confidence conv on 4 agents at
+    120 x 120 takes ~1.2 ms with 2 threads against ~0.13 ms as ``baddbmm``; wider ones are on par.
+    """
+
+    def __init__(self, cin: int, cout: int, bias: bool = True) -> None:
+        super().__init__(cin, cout, 1, bias=bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 4 or not x.is_contiguous():
+            return super().forward(x)
+        n, c, h, w = x.shape
+        weight = self.weight.view(1, self.out_channels, c).expand(n, -1, -1)
+        flat = x.view(n, c, h * w)
+        if self.bias is None:
+            out = torch.bmm(weight, flat)
+        else:
+            out = torch.baddbmm(self.bias.view(1, self.out_channels, 1), weight, flat)
+        return out.view(n, self.out_channels, h, w)
+
+
+def _conv(cin: int, cout: int, kernel: int = 1, groups: int = 1, bias: bool = True) -> nn.Conv2d:
+    """Conv with He initialisation for the ReLU that follows (there is no normalisation inside the
+    pyramid, so every agent's features are independent of the other agents, in training too)."""
+    if kernel == 1 and groups == 1:
+        conv: nn.Conv2d = Conv1x1(cin, cout, bias=bias)
+    else:
+        conv = nn.Conv2d(cin, cout, kernel, 1, kernel // 2, groups=groups, bias=bias)
+    nn.init.kaiming_normal_(conv.weight, mode="fan_in", nonlinearity="relu")
+    if conv.bias is not None:
+        nn.init.zeros_(conv.bias)
+    return conv
+
+
+class SeparableBlock(nn.Module):
+    """Residual block ``relu(x + pw(relu(dw3x3(x))))``; ``pointwise=False`` drops the 1x1 (a
+    depthwise-only block, the only kind affordable at full resolution)."""
+
+    def __init__(self, channels: int, pointwise: bool = True) -> None:
+        super().__init__()
+        self.depthwise = _conv(channels, channels, 3, groups=channels)
+        self.pointwise = _conv(channels, channels) if pointwise else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.depthwise(x)
+        if self.pointwise is not None:
+            y = self.pointwise(y.relu_())
+        return y.add_(x).relu_()
+
+
+def avg_pool(x: torch.Tensor, stride: int) -> torch.Tensor:
+    """``F.avg_pool2d(x, stride)``; for stride 2 as two pairwise adds of strided views, about 4x
+    faster on CPU for NCHW maps (where the pooling kernel and depthwise convs are slow)."""
+    if stride == 1:
+        return x
+    n, c, h, w = x.shape
+    if stride != 2 or h % 2 or w % 2:
+        return F.avg_pool2d(x, stride)
+    rows = x.reshape(n, c, h // 2, 2 * w)
+    pairs = (rows[..., :w] + rows[..., w:]).view(n, c, h // 2, w // 2, 2)  # rows 2i + 2i+1
+    return (pairs[..., 0] + pairs[..., 1]).mul_(0.25)
+
+
+class PyramidStage(nn.Module):
+    """One pyramid scale: ``stride`` x ``stride`` average pooling, a 1x1 + ReLU if the channels
+    change, then ``blocks`` :class:`SeparableBlock` s (whose depthwise 3x3 does the learned spatial
+    filtering; a learned stride-2 depthwise conv on full-resolution NCHW maps costs ~5x more)."""
+
+    def __init__(self, cin: int, cout: int, stride: int, blocks: int, pointwise: bool = True) -> None:
+        super().__init__()
+        self.stride = stride
+        self.project = _conv(cin, cout) if cin != cout else None
+        self.blocks = nn.Sequential(*(SeparableBlock(cout, pointwise) for _ in range(blocks)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = avg_pool(x, self.stride)
+        if self.project is not None:
+            x = self.project(x).relu_()
+        return self.blocks(x)
+
+
+def masked_agent_softmax(scores: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+    """Per-pixel softmax over agents (dim 0) of ``scores (N, 1, H, W)``, with weight exactly 0
+    where ``valid`` is 0; a pixel no agent covers gets all-zero weights."""
+    if valid is None:
+        return torch.softmax(scores, dim=0)
+    keep = valid > 0
+    w = torch.softmax(scores.masked_fill(~keep, _MASKED_LOGIT), dim=0)
+    return w * keep.to(w.dtype)
+
+
+def weighted_agent_sum(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """``sum_n weights[n] * x[n]``: ``(N, C, H, W)``, ``(N, 1, H, W)`` -> ``(1, C, H, W)``.
+
+    Accumulates in place agent by agent, which avoids an ``(N, C, H, W)`` temporary (half the
+    memory traffic of ``(x * weights).sum(0)`` at full resolution)."""
+    out = x[:1] * weights[:1]
+    for i in range(1, len(x)):
+        out = out.addcmul_(x[i : i + 1], weights[i : i + 1])
+    return out
+
+
+class PyramidFusion(nn.Module):
+    """Pyramid fusion of the ego's and its collaborators' maps, already warped into the ego frame.
+
+    ``forward(features, valid=None)``: ``features (N, C, H, W)`` with ``N >= 1`` agents, index 0
+    the ego (the fusion is symmetric in the agents, so order only matters for the logits' order),
+    or a list of such tensors, one per sample (batched through the backbone together); ``valid``
+    ``(N, 1, H, W)`` (or a list) marks where each warped map holds data
+    (:func:`hydra_env.perception.warp.warp_mask`), ``None`` meaning everywhere. Returns a
+    :class:`FusionOutput` with ``fused (B, in_channels, H, W)``.
+
+    Constructor: ``in_channels`` and ``grid`` are the ego encoder's feature channels and grid
+    (PointPillars: 64, 0.8 m cells); ``channels``, ``strides``, ``blocks`` give each scale's width,
+    stride and number of residual blocks (scale 0 must have stride 1; its blocks are depthwise
+    only); ``weighting`` picks HEAL's ``softmax(sigmoid(logit))`` or ``softmax(logit)``;
+    ``confidence_prior`` sets the confidence heads' initial foreground probability.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        grid: BEVGrid,
+        channels: Sequence[int] = (64, 64, 96),
+        strides: Sequence[int] = (1, 2, 4),
+        blocks: Sequence[int] = (0, 1, 1),
+        weighting: Literal["sigmoid", "logit"] = "sigmoid",
+        confidence_prior: float = 0.1,
+    ) -> None:
+        super().__init__()
+        _check_pyramid(in_channels, grid, channels, strides, blocks, weighting)
+        self.in_channels, self.grid, self.weighting = in_channels, grid, weighting
+        self.channels, self.strides = tuple(channels), tuple(strides)
+        cins, prev = (in_channels, *channels[:-1]), (1, *strides[:-1])
+        self.stages = nn.ModuleList(
+            PyramidStage(ci, co, s // p, b, pointwise=s > 1)
+            for ci, co, s, p, b in zip(cins, channels, strides, prev, blocks)
+        )
+        self.confidence = nn.ModuleList(Conv1x1(c, 1) for c in channels)
+        for head in self.confidence:
+            nn.init.constant_(head.bias, -math.log((1.0 - confidence_prior) / confidence_prior))
+        self.shrink = nn.ModuleList(Conv1x1(c, in_channels, bias=False) for c in channels)
+        self.shrink_norm = nn.BatchNorm2d(in_channels)
+
+    @property
+    def out_channels(self) -> int:
+        return self.in_channels
+
+    def forward(
+        self,
+        features: torch.Tensor | Sequence[torch.Tensor],
+        valid: torch.Tensor | Sequence[torch.Tensor | None] | None = None,
+    ) -> FusionOutput:
+        feats, masks = _as_samples(features, valid)
+        counts = [len(f) for f in feats]
+        for f, m in zip(feats, masks):
+            self._check_sample(f, m)
+        x = feats[0] if len(feats) == 1 else torch.cat(feats)
+        pyramid = self.multiscale(x)
+        logits = [head(p) for head, p in zip(self.confidence, pyramid)]
+        fused = [self._fuse_scale(p, lg, masks, counts, s) for p, lg, s in zip(pyramid, logits, self.strides)]
+        return FusionOutput(self.decode(fused), logits)
+
+    def multiscale(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Per-agent feature maps at every scale, ``[(N, channels[s], H / stride_s, W / stride_s)]``."""
+        out = []
+        for stage in self.stages:
+            x = stage(x)
+            out.append(x)
+        return out
+
+    def decode(self, fused: list[torch.Tensor]) -> torch.Tensor:
+        """Upsample every fused scale to stride 1, concat, 1x1 shrink, BN, ReLU: ``(B, C_out, H, W)``.
+
+        Computed top-down as ``t = W_s f_s + up(t)`` from the coarsest scale, with ``W_s`` the
+        shrink's slice for scale ``s``: bilinear upsampling is linear per channel and commutes
+        with a 1x1 conv, so this is the concat + shrink with scale ``s`` upsampled by successive
+        bilinear steps, while only one ``C_out``-channel map is ever upsampled per step.
+        """
+        t = self.shrink[-1](fused[-1])
+        for conv, f in zip(reversed(self.shrink[:-1]), reversed(fused[:-1])):
+            t = conv(f).add_(F.interpolate(t, size=f.shape[-2:], mode="bilinear", align_corners=False))
+        return self.shrink_norm(t).relu_()
+
+    def agent_weights(self, logits: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+        """``(N, 1, h, w)`` per-pixel fusion weights of one sample's agents at one scale."""
+        scores = torch.sigmoid(logits) if self.weighting == "sigmoid" else logits
+        return masked_agent_softmax(scores, valid)
+
+    def _fuse_scale(self, x: torch.Tensor, logits: torch.Tensor, masks: list[torch.Tensor | None],
+                    counts: list[int], stride: int) -> torch.Tensor:
+        """Weighted sum over each sample's agents at one scale: ``(B, C_s, h, w)``."""
+        out = []
+        for xb, lb, m in zip(x.split(counts), logits.split(counts), masks):
+            if len(xb) == 1 and m is None:  # ego alone: weight 1 everywhere
+                out.append(xb)
+                continue
+            mb = None if m is None else m.to(xb.dtype)
+            if mb is not None and stride > 1:
+                mb = F.max_pool2d(mb, stride)  # a coarse cell is valid if any of its cells is
+            out.append(weighted_agent_sum(xb, self.agent_weights(lb, mb)))
+        return out[0] if len(out) == 1 else torch.cat(out)
+
+    def _check_sample(self, f: torch.Tensor, m: torch.Tensor | None) -> None:
+        expect = (self.in_channels, self.grid.ny, self.grid.nx)
+        if f.ndim != 4 or len(f) < 1 or tuple(f.shape[1:]) != expect:
+            raise ValueError(f"PyramidFusion: features must be (N >= 1, {', '.join(map(str, expect))}); "
+                             f"got {tuple(f.shape)}")
+        if m is not None and tuple(m.shape) != (len(f), 1, *expect[1:]):
+            raise ValueError(f"PyramidFusion: valid must be ({len(f)}, 1, {expect[1]}, {expect[2]}); "
+                             f"got {tuple(m.shape)}")
+
+
+def _as_samples(
+    features: torch.Tensor | Sequence[torch.Tensor],
+    valid: torch.Tensor | Sequence[torch.Tensor | None] | None,
+) -> tuple[list[torch.Tensor], list[torch.Tensor | None]]:
+    """Normalise one sample or a list of samples to parallel lists of features and masks."""
+    if isinstance(features, torch.Tensor):
+        if valid is not None and not isinstance(valid, torch.Tensor):
+            raise TypeError("PyramidFusion: a single features tensor takes a single valid tensor (or None)")
+        return [features], [valid]
+    feats = list(features)
+    masks: list[torch.Tensor | None] = [None] * len(feats) if valid is None else list(valid)  # type: ignore[arg-type]
+    if not feats or len(masks) != len(feats):
+        raise ValueError(f"PyramidFusion: {len(feats)} samples of features but {len(masks)} of valid masks")
+    return feats, masks
+
+
+def _check_pyramid(in_channels: int, grid: BEVGrid, channels: Sequence[int], strides: Sequence[int],
+                   blocks: Sequence[int], weighting: str) -> None:
+    """Raise on an inconsistent pyramid configuration."""
+    if not (len(channels) == len(strides) == len(blocks) >= 1):
+        raise ValueError(f"PyramidFusion: channels {channels}, strides {strides}, blocks {blocks} "
+                         "must have one entry per scale")
+    if in_channels < 1 or min(channels) < 1 or min(blocks) < 0:
+        raise ValueError(f"PyramidFusion: channels must be positive, blocks non-negative; "
+                         f"got {in_channels}, {channels}, {blocks}")
+    steps = list(zip(strides, strides[1:]))
+    if strides[0] != 1 or any(b % a or b <= a for a, b in steps):
+        raise ValueError(f"PyramidFusion: strides must start at 1 and each divide the next; got {strides}")
+    for s in strides:
+        grid.downsample(s)  # raises if the stride does not divide the grid
+    if weighting not in ("sigmoid", "logit"):
+        raise ValueError(f"PyramidFusion: weighting must be 'sigmoid' or 'logit'; got {weighting!r}")
+
+
+def foreground_loss(
+    logits_per_scale: Sequence[torch.Tensor],
+    targets: torch.Tensor,
+    scale_weights: Sequence[float] = SCALE_WEIGHTS,
+    alpha: float = 0.25,
+    gamma: float = 2.0,
+) -> torch.Tensor:
+    """HEAL's occupancy loss on the confidence logits.
+
+    ``targets (N, 1, H, W)`` are binary foreground maps at stride 1 (one per agent, in the ego
+    frame); at a scale of stride ``k`` they are max-pooled by ``k`` (a coarse cell is foreground if
+    any fine cell is). Per scale: sigmoid focal loss summed over pixels, divided by the agent's
+    number of positives (at least 1), averaged over agents, times the scale's weight; summed.
+    """
+    if len(logits_per_scale) > len(scale_weights):
+        raise ValueError(f"foreground_loss: {len(logits_per_scale)} scales but {len(scale_weights)} weights")
+    if targets.ndim != 4 or targets.shape[1] != 1:
+        raise ValueError(f"foreground_loss: targets must be (N, 1, H, W); got {tuple(targets.shape)}")
+    total = targets.new_zeros(())
+    for logits, weight in zip(logits_per_scale, scale_weights):
+        t = _pool_targets(targets.to(logits.dtype), logits.shape)
+        per_pixel = sigmoid_focal_loss(logits, t, alpha, gamma)
+        per_agent = per_pixel.flatten(1).sum(1) / t.flatten(1).sum(1).clamp(min=1.0)
+        total = total + weight * per_agent.mean()
+    return total
+
+
+def sigmoid_focal_loss(
+    logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0
+) -> torch.Tensor:
+    """Elementwise focal loss ``alpha_t (1 - p_t)^gamma BCE`` (Lin et al.), numerically stable."""
+    p = torch.sigmoid(logits)
+    bce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = targets * p + (1.0 - targets) * (1.0 - p)
+    alpha_t = targets * alpha + (1.0 - targets) * (1.0 - alpha)
+    return alpha_t * (1.0 - p_t).pow(gamma) * bce
+
+
+def _pool_targets(targets: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """Max-pool stride-1 targets to the spatial size of ``shape`` (N, 1, h, w)."""
+    if targets.shape[0] != shape[0]:
+        raise ValueError(f"foreground_loss: {targets.shape[0]} target maps for {shape[0]} agents")
+    h, w = targets.shape[-2:]
+    k = h // shape[-2]
+    if k < 1 or h != k * shape[-2] or w != k * shape[-1]:
+        raise ValueError(f"foreground_loss: targets {h}x{w} are not a whole multiple of logits {shape[-2]}x{shape[-1]}")
+    return targets if k == 1 else F.max_pool2d(targets, k)
