@@ -84,9 +84,35 @@ def _train_and_save(config, args: argparse.Namespace, command: str) -> None:  # 
         print(f"saved {config.run_name} to the zoo ({meta.num_parameters} parameters, sha256 {meta.sha256[:12]})")
 
 
+def _cmd_train_collaborative(args: argparse.Namespace, name: str) -> int:
+    from hydra_env.perception import zoo
+    from hydra_env.perception.collaborative import CollabTrainConfig, train_collaborative
+    from hydra_env.perception.samples import collect_samples
+    from hydra_env.perception.train import TrainConfig, evaluate_detector
+
+    if args.arch != "pointpillars":
+        raise ValueError(f"--collaborative trains the ego's PointPillars fusion model; got --arch {args.arch}")
+    cfg = CollabTrainConfig(base=name, domain=args.domain, steps=args.collab_steps, seed=args.seed,
+                            out_dir=str(args.out_dir))
+    model, metrics, _ = train_collaborative(cfg, progress=not args.quiet)
+    val = collect_samples(TrainConfig(domain=args.domain).data_config("val"), args.domain,
+                          model.info.feature_grid, progress=not args.quiet)
+    single = evaluate_detector(model.detector, val)
+    print(f"{name} after joint training, single-agent (held-out)\n{single}")
+    command = (f"hydra-env train --arch pointpillars --domain {args.domain} --seed {args.seed} --collaborative "
+               f"--collab-steps {args.collab_steps}")
+    previous = zoo.card(name, args.zoo_dir)
+    zoo.save(model, single.as_dict(), previous.training_command + " && " + command, root=args.zoo_dir,
+             collaborative={"training_command": command, **metrics})
+    print(f"saved {name} with its fusion net to the zoo")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     abbrev = {"pointpillars": "pp"}.get(args.arch, args.arch)
     name = args.name or f"{abbrev}-{args.domain}-s{args.seed}"
+    if args.collaborative:
+        return _cmd_train_collaborative(args, name)
     command = (f"hydra-env train --arch {args.arch} --domain {args.domain} --seed {args.seed} --steps {args.steps} "
                f"--batch-size {args.batch_size} --train-sequences {args.train_sequences}")
     _train_and_save(_train_config(args, args.arch, args.domain, args.seed, name), args, command)
@@ -171,6 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=_non_negative_int, default=0, help="training seed (default 0)")
     train.add_argument("--name", default="", help="run / model name (default e.g. pp-d0-s0)")
     train.add_argument("--save-to-zoo", action="store_true", help="save the trained model into the zoo")
+    train.add_argument("--collaborative", action="store_true",
+                       help="fine-tune the zoo model NAME jointly with a fresh pyramid fusion net on multi-agent "
+                       "samples and save both to the zoo (the ego's collaborative model)")
+    train.add_argument("--collab-steps", type=_positive_int, default=600, help="steps of --collaborative (default 600)")
     _add_training_options(train)
     train.set_defaults(func=_cmd_train)
 

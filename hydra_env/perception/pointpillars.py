@@ -5,7 +5,7 @@ Each point is decorated with its offsets to the pillar's point mean and to the p
 (9 features), passed through a shared linear + BN + ReLU (the PointNet), and max-pooled per pillar
 with ``scatter_reduce`` over all points (no per-pillar point cap, no Python loop). The pseudo-image
 (240 x 240) goes through a two-stage backbone (strides 2 and 4) whose stages are upsampled to
-stride 2 and concatenated: the feature map ``F`` is 64 channels at 0.8 m (120 x 120).
+stride 2 and concatenated: the feature map ``F`` is 64 channels (32 + 32) at 0.8 m (120 x 120).
 """
 
 from __future__ import annotations
@@ -75,17 +75,17 @@ class PointPillarsEncoder(BEVEncoder):
 
     arch = "pointpillars"
 
-    def __init__(self, pillar: float = 0.4, pfn_channels: int = 32, channels: tuple[int, int] = (32, 64)) -> None:
+    def __init__(self, pillar: float = 0.4, pfn_channels: int = 32, channels: tuple[int, int] = (32, 96)) -> None:
         super().__init__()
         self.input_grid = BEVGrid(cell=pillar)
         self.voxel_size = (pillar, pillar, self.input_grid.z_max - self.input_grid.z_min)
         self.pfn = PillarFeatureNet(self.input_grid, pfn_channels)
         c1, c2 = channels
         self.stage1 = nn.Sequential(_conv(pfn_channels, c1, stride=2), _conv(c1, c1))  # stride 2
-        self.stage2 = nn.Sequential(_conv(c1, c2, stride=2), _conv(c2, c2), _conv(c2, c2))  # stride 4
-        self.up2 = nn.Sequential(nn.ConvTranspose2d(c2, c2 // 2, 2, stride=2, bias=False), nn.BatchNorm2d(c2 // 2),
+        self.stage2 = nn.Sequential(_conv(c1, c2, stride=2), _conv(c2, c2))  # stride 4
+        self.up2 = nn.Sequential(nn.ConvTranspose2d(c2, c1, 2, stride=2, bias=False), nn.BatchNorm2d(c1),
                                  nn.ReLU(inplace=True))
-        self.out_channels = c1 + c2 // 2
+        self.out_channels = 2 * c1
         self.out_grid = self.input_grid.downsample(2)
 
     def forward(self, points: list[torch.Tensor]) -> torch.Tensor:

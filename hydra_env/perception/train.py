@@ -46,7 +46,7 @@ class TrainConfig:
     """Sensor domain of the training scans (see hydra_env.world.domains)."""
     seed: int = 0
     """Seeds weight init, batch order and augmentation; with arch/domain it names the model."""
-    steps: int = 1500
+    steps: int = 2000
     """Optimizer steps."""
     batch_size: int = 4
     lr: float = 3e-3

@@ -21,7 +21,8 @@ from safetensors.torch import load_file, save_file
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.types import ModelInfo
 
-__all__ = ["ZOO_DIR", "ZOO_SPECS", "ModelCard", "ZooError", "ZooSpec", "available", "card", "load", "save"]
+__all__ = ["ZOO_DIR", "ZOO_SPECS", "ModelCard", "ZooError", "ZooSpec", "available", "card", "load",
+           "load_collaborative", "save"]
 
 ZOO_DIR = Path(__file__).resolve().parent / "weights"
 """Where the shipped weights and cards live (package data)."""
@@ -60,6 +61,9 @@ class ModelCard:
     validation_ap: dict[str, Any]  # APTable.as_dict() on the held-out split
     num_parameters: int
     sha256: str
+    collaborative: dict[str, Any] | None = None
+    """For the ego model: the fusion net's training command and validation figures (its weights,
+    ``fusion.*`` and ``fused_head.*``, are in the same file)."""
 
     def to_json(self) -> dict[str, Any]:
         out = asdict(self)
@@ -96,9 +100,8 @@ def card(name: str, root: str | os.PathLike[str] | None = None) -> ModelCard:
         raise ZooError(f"model card is malformed ({exc!r}): {card_path}") from exc
 
 
-def load(name: str, root: str | os.PathLike[str] | None = None) -> Detector:
-    """The trained detector ``name`` in eval mode; its weights' sha256 must match the card."""
-    base = Path(root) if root is not None else ZOO_DIR
+def _verified_state(name: str, base: Path) -> tuple[ModelCard, dict[str, Any], Path]:
+    """Card, tensors and path of ``name`` after checking the weights' sha256 against the card."""
     meta = card(name, base)
     weights_path, _ = _paths(name, base)
     try:
@@ -109,22 +112,51 @@ def load(name: str, root: str | os.PathLike[str] | None = None) -> Detector:
     if digest != meta.sha256:
         raise ZooError(f"weights of {name!r} are corrupt or replaced (sha256 {digest[:12]}..., card says "
                        f"{meta.sha256[:12]}...): {weights_path}")
-    model = Detector(meta.info)
     try:
-        state = load_file(str(weights_path))
-        model.load_state_dict(state, strict=True)
-    except Exception as exc:  # safetensors header errors, missing / unexpected keys, shape mismatches
-        raise ZooError(f"weights of {name!r} do not fit a {meta.info.arch} model ({exc}): {weights_path}") from exc
+        return meta, load_file(str(weights_path)), weights_path
+    except Exception as exc:  # safetensors header errors
+        raise ZooError(f"weights of {name!r} cannot be read ({exc}): {weights_path}") from exc
+
+
+def _load_into(module: Any, state: dict[str, Any], name: str, path: Path) -> None:
+    try:
+        module.load_state_dict(state, strict=True)
+    except Exception as exc:  # missing / unexpected keys, shape mismatches
+        raise ZooError(f"weights of {name!r} do not fit the model ({exc}): {path}") from exc
+
+
+def load(name: str, root: str | os.PathLike[str] | None = None) -> Detector:
+    """The trained detector ``name`` in eval mode; its weights' sha256 must match the card."""
+    meta, state, path = _verified_state(name, Path(root) if root is not None else ZOO_DIR)
+    model = Detector(meta.info)
+    _load_into(model, {k: v for k, v in state.items() if not k.startswith(_COLLAB_PREFIXES)}, name, path)
     return model.eval()
 
 
-def save(model: Detector, validation_ap: dict[str, Any], training_command: str,
-         root: str | os.PathLike[str] | None = None) -> ModelCard:
-    """Write ``model`` as ``<name>.safetensors`` + ``<name>.json`` into the zoo folder."""
+def load_collaborative(name: str = "pp-d0-s0", root: str | os.PathLike[str] | None = None) -> Any:
+    """The ego's :class:`~hydra_env.perception.collaborative.CollaborativeModel` (detector + fusion)."""
+    from hydra_env.perception.collaborative import CollaborativeModel
+
+    meta, state, path = _verified_state(name, Path(root) if root is not None else ZOO_DIR)
+    if meta.collaborative is None or not any(k.startswith(_COLLAB_PREFIXES) for k in state):
+        raise ZooError(f"zoo model {name!r} ships no fusion net (train it with `hydra-env train-collab`): {path}")
+    model = CollaborativeModel(Detector(meta.info))
+    _load_into(model, {(k if k.startswith(_COLLAB_PREFIXES) else f"detector.{k}"): v for k, v in state.items()},
+               name, path)
+    return model.eval()
+
+
+_COLLAB_PREFIXES = ("fusion.", "fused_head.")
+
+
+def save(model: Any, validation_ap: dict[str, Any], training_command: str,
+         root: str | os.PathLike[str] | None = None, collaborative: dict[str, Any] | None = None) -> ModelCard:
+    """Write a Detector (or a CollaborativeModel, with ``collaborative`` metadata) as
+    ``<name>.safetensors`` + ``<name>.json`` into the zoo folder."""
     base = Path(root) if root is not None else ZOO_DIR
     base.mkdir(parents=True, exist_ok=True)
     weights_path, card_path = _paths(model.info.name, base)
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    state = {k.removeprefix("detector."): v.detach().contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(weights_path), metadata={"name": model.info.name, "arch": model.info.arch})
     meta = ModelCard(
         info=model.info,
@@ -132,6 +164,7 @@ def save(model: Detector, validation_ap: dict[str, Any], training_command: str,
         validation_ap=validation_ap,
         num_parameters=sum(p.numel() for p in model.parameters()),
         sha256=hashlib.sha256(weights_path.read_bytes()).hexdigest(),
+        collaborative=collaborative,
     )
     card_path.write_text(json.dumps(meta.to_json(), indent=1))
     return meta
