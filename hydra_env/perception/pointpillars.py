@@ -4,8 +4,9 @@ Pillars are 0.4 m x 0.4 m over the full height (the paper's [0.4, 0.4, 30]; our 
 Each point is decorated with its offsets to the pillar's point mean and to the pillar centre
 (9 features), passed through a shared linear + BN + ReLU (the PointNet), and max-pooled per pillar
 with ``scatter_reduce`` over all points (no per-pillar point cap, no Python loop). The pseudo-image
-(240 x 240) goes through a two-stage backbone (strides 2 and 4) whose stages are upsampled to
-stride 2 and concatenated: the feature map ``F`` is 64 channels (32 + 32) at 0.8 m (120 x 120).
+(240 x 240) goes through a three-stage backbone (strides 2, 4 and 8; the coarsest gives the centre
+cell of a 12 m truck a receptive field spanning the whole truck) whose stages are upsampled to
+stride 2 and concatenated: the feature map ``F`` is 64 channels (32 + 16 + 16) at 0.8 m (120 x 120).
 """
 
 from __future__ import annotations
@@ -75,20 +76,29 @@ class PointPillarsEncoder(BEVEncoder):
 
     arch = "pointpillars"
 
-    def __init__(self, pillar: float = 0.4, pfn_channels: int = 32, channels: tuple[int, int] = (32, 96)) -> None:
+    def __init__(self, pillar: float = 0.4, pfn_channels: int = 32, channels: tuple[int, int, int] = (32, 96, 128),
+                 up_channels: tuple[int, int] = (16, 16)) -> None:
         super().__init__()
         self.input_grid = BEVGrid(cell=pillar)
         self.voxel_size = (pillar, pillar, self.input_grid.z_max - self.input_grid.z_min)
         self.pfn = PillarFeatureNet(self.input_grid, pfn_channels)
-        c1, c2 = channels
-        self.stage1 = nn.Sequential(_conv(pfn_channels, c1, stride=2), _conv(c1, c1))  # stride 2
-        self.stage2 = nn.Sequential(_conv(c1, c2, stride=2), _conv(c2, c2))  # stride 4
-        self.up2 = nn.Sequential(nn.ConvTranspose2d(c2, c1, 2, stride=2, bias=False), nn.BatchNorm2d(c1),
-                                 nn.ReLU(inplace=True))
-        self.out_channels = 2 * c1
+        c1, c2, c3 = channels
+        u2, u3 = up_channels
+        self.stage1 = nn.Sequential(_conv(pfn_channels, c1, stride=2), _conv(c1, c1))  # stride 2, 0.8 m
+        self.stage2 = nn.Sequential(_conv(c1, c2, stride=2), _conv(c2, c2))  # stride 4, 1.6 m
+        self.stage3 = nn.Sequential(_conv(c2, c3, stride=2), _conv(c3, c3))  # stride 8, 3.2 m: trucks fit in view
+        self.up2 = _up(c2, u2, 2)
+        self.up3 = _up(c3, u3, 4)
+        self.out_channels = c1 + u2 + u3
         self.out_grid = self.input_grid.downsample(2)
 
     def forward(self, points: list[torch.Tensor]) -> torch.Tensor:
         x1 = self.stage1(self.pfn(points))
-        x2 = self.up2(self.stage2(x1))
-        return torch.cat([x1, x2], dim=1)
+        x2 = self.stage2(x1)
+        x3 = self.stage3(x2)
+        return torch.cat([x1, self.up2(x2), self.up3(x3)], dim=1)
+
+
+def _up(cin: int, cout: int, factor: int) -> nn.Sequential:
+    return nn.Sequential(nn.ConvTranspose2d(cin, cout, factor, stride=factor, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
