@@ -67,7 +67,7 @@ def _cmd_show_frame(args: argparse.Namespace) -> int:
 
 
 def _train_config(args: argparse.Namespace, arch: str, domain: str, seed: int, name: str = ""):  # noqa: ANN202
-    from hydra_env.perception.train import TrainConfig
+    from hydra_env.perception.train_config import TrainConfig
 
     return TrainConfig(arch=arch, domain=domain, seed=seed, steps=args.steps, batch_size=args.batch_size,
                        train_sequences=args.train_sequences, out_dir=str(args.out_dir), name=name)
@@ -135,7 +135,7 @@ def _cmd_train_zoo(args: argparse.Namespace) -> int:
 
 
 def _add_training_options(p: argparse.ArgumentParser) -> None:
-    from hydra_env.perception.train import TrainConfig
+    from hydra_env.perception.train_config import TrainConfig
 
     d = TrainConfig()
     p.add_argument("--steps", type=_positive_int, default=d.steps, help=f"optimizer steps (default {d.steps})")

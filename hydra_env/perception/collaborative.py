@@ -224,7 +224,7 @@ def train_collaborative(cfg: CollabTrainConfig, progress: bool = True) -> tuple[
     run = Path(cfg.out_dir) / f"{cfg.base}-collab"
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
-    from hydra_env.perception.train import TRAIN_DATA_SEED, VAL_DATA_SEED
+    from hydra_env.perception.train_config import TRAIN_DATA_SEED, VAL_DATA_SEED
 
     train = group_samples(DatasetConfig(seed=TRAIN_DATA_SEED, num_sequences=cfg.train_sequences, num_frames=30,
                                         domains=(cfg.domain,)), cfg.domain, grid, cfg.frame_stride, rng,
