@@ -134,6 +134,26 @@ def _cmd_train_zoo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_zoo(args: argparse.Namespace) -> int:
+    from hydra_env.perception.zoo import ZOO_SPECS, available, card
+
+    present = available(args.zoo_dir)
+    print(f"{'model':<16}{'arch':<14}{'domain':<8}{'params':>8}  {'fusion':<7}validation AP (held-out split)")
+    for name in sorted(set(ZOO_SPECS) | set(present)):
+        if name not in present:
+            spec = ZOO_SPECS[name]
+            print(f"{name:<16}{spec.arch:<14}{spec.domain:<8}{'-':>8}  {'-':<7}not trained yet: hydra-env train-zoo --only {name}")
+            continue
+        c = card(name, args.zoo_dir)
+        ap = c.validation_ap.get("ap", {})
+        cells = [f"{cls}@{iou}={ap[iou][cls]:.3f}" for iou, cls in (("0.5", "vehicle"), ("0.5", "truck"),
+                                                                   ("0.3", "pedestrian"), ("0.7", "total"))
+                 if ap.get(iou, {}).get(cls) is not None]
+        fusion = "yes" if c.collaborative else "no"
+        print(f"{name:<16}{c.info.arch:<14}{c.info.domain:<8}{c.num_parameters:>8}  {fusion:<7}{'  '.join(cells)}")
+    return 0
+
+
 def _add_training_options(p: argparse.ArgumentParser) -> None:
     from hydra_env.perception.train_config import TrainConfig
 
@@ -212,6 +232,11 @@ def build_parser() -> argparse.ArgumentParser:
     train_zoo.add_argument("--only", nargs="+", default=None, help="train only these zoo names")
     _add_training_options(train_zoo)
     train_zoo.set_defaults(func=_cmd_train_zoo, save_to_zoo=True)
+
+    zoo_cmd = sub.add_parser("zoo", help="list the model zoo with each model's validation AP",
+                             description="List the shipped detectors (and the ones not trained yet) with their cards.")
+    zoo_cmd.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder (default: the package's)")
+    zoo_cmd.set_defaults(func=_cmd_zoo)
     return parser
 
 

@@ -236,6 +236,9 @@ def test_zoo_save_load_and_integrity(tmp_path: Path, frame):
     assert torch.equal(loaded.encode(pts), model.encode(pts))
     assert loaded.info == model.info
     assert (tmp_path / "pp-tiny.safetensors").stat().st_size < 5 * 2**20
+    from hydra_env.cli import main
+
+    assert main(["zoo", "--zoo-dir", str(tmp_path)]) == 0
     with pytest.raises(zoo.ZooError, match="no model 'nope'"):
         zoo.load("nope", root=tmp_path)
     w = tmp_path / "pp-tiny.safetensors"
