@@ -38,3 +38,4 @@ def test_readme_python_tour_runs():
     acc = namespace["acc"]
     assert acc.ap(0.5, "vehicle") == 1.0 and acc.ap(0.7, "vehicle") == 0.0
     assert namespace["frame"].object_boxes.shape[1] == 7
+    assert tuple(namespace["F"].shape) == (64, 120, 120) and namespace["dets"].boxes.shape[1] == 7
