@@ -165,21 +165,27 @@ def test_pointpillars_detector_shapes_and_determinism(frame):
     assert torch.allclose(batch[0], f1, atol=1e-5)
 
 
-def test_a_few_steps_reduce_the_loss(frame):
-    torch.manual_seed(0)
-    model = Detector.create("pp-test", "pointpillars", "d0", 0)
+def _fit_one_view(frame, seed: int, steps: int, lr: float) -> tuple[Detector, list[float], object]:
+    """A fresh detector fitted to agent 0's view of ``frame``; returns it, the losses and the view."""
+    torch.manual_seed(seed)
+    model = Detector.create("pp-test", "pointpillars", "d0", seed)
     s = frame_samples(frame, "d0", GRID)[0]
     pts = [torch.from_numpy(s.points)]
     tg = collate_targets([build_targets(s.boxes, s.labels, GRID)])
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr)
     losses = []
-    for _ in range(25):
+    for _ in range(steps):
         _, out = model(pts)
         loss = head_loss(out, tg)["total"]
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(loss.item())
+    return model, losses, s
+
+
+def test_a_few_steps_reduce_the_loss(frame):
+    _, losses, _ = _fit_one_view(frame, seed=0, steps=25, lr=3e-3)
     assert losses[-1] < 0.5 * losses[0]
 
 
@@ -254,18 +260,7 @@ def test_zoo_save_load_and_integrity(tmp_path: Path, frame):
 
 def test_decoded_boxes_match_gt_after_fitting_one_scene(frame):
     """End to end on one scene: after fitting it, the detector finds its vehicles at IoU >= 0.5."""
-    torch.manual_seed(1)
-    model = Detector.create("pp-test", "pointpillars", "d0", 1)
-    s = frame_samples(frame, "d0", GRID)[0]
-    pts = [torch.from_numpy(s.points)]
-    tg = collate_targets([build_targets(s.boxes, s.labels, GRID)])
-    opt = torch.optim.AdamW(model.parameters(), lr=5e-3)
-    for _ in range(120):
-        _, out = model(pts)
-        loss = head_loss(out, tg)["total"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    model, _, s = _fit_one_view(frame, seed=1, steps=120, lr=5e-3)
     dets = model.detect(s.points, score_threshold=0.3)
     veh = s.boxes[s.labels == 0]
     iou = bev_iou(veh, dets.boxes[dets.labels == 0])
