@@ -42,6 +42,17 @@ def test_group_sample_geometry(frame):
     assert np.hypot(g.boxes[:, 0], g.boxes[:, 1]).min() > 1.0  # the ego's own vehicle is no target
 
 
+def test_evaluate_fusion_can_keep_only_groups_where_collaborators_add_objects(frame, model):
+    from hydra_env.perception.collaborative import adds_objects, evaluate_fusion
+
+    g = group_sample(frame, 0, [1, 2], "d0", GRID)
+    solo = group_sample(frame, 0, [], "d0", GRID)
+    assert adds_objects(g) and not adds_objects(solo)
+    alone, fused = evaluate_fusion(model, [g, solo], only_adding=True)
+    assert alone.num_frames == fused.num_frames == 1
+    assert evaluate_fusion(model, [g, solo])[0].num_frames == 2
+
+
 def test_fuse_and_local_decode_contracts(frame, model):
     g = group_sample(frame, 0, [1], "d0", GRID)
     maps = [model.detector.encode(v.points) for v in g.views]

@@ -40,8 +40,8 @@ from hydra_env.perception.samples import DetectionSample, agent_sample
 from hydra_env.perception.types import Detections, ModelInfo
 from hydra_env.perception.warp import warp_mask, warp_to_ego
 
-__all__ = ["CollaborativeModel", "GroupSample", "CollabTrainConfig", "group_samples", "train_collaborative",
-           "evaluate_fusion"]
+__all__ = ["CollaborativeModel", "GroupSample", "CollabTrainConfig", "adds_objects", "group_samples",
+           "train_collaborative", "evaluate_fusion"]
 
 
 class CollaborativeModel(nn.Module):
@@ -200,10 +200,17 @@ def collaborative_loss(model: CollaborativeModel, batch: Sequence[GroupSample], 
     return {"total": total, "fused": fused["total"].detach(), "single": single["total"].detach(), "foreground": fg.detach()}
 
 
-def evaluate_fusion(model: CollaborativeModel, groups: Sequence[GroupSample], num_collaborators: int | None = None) -> tuple[APTable, APTable]:
-    """(ego alone with its own head, ego + collaborators through fusion) AP on each group's fused GT."""
+def adds_objects(group: GroupSample) -> bool:
+    """Whether the collaborators see objects in range that the ego's own scan misses."""
+    return len(group.boxes) > len(group.views[0].boxes)
+
+
+def evaluate_fusion(model: CollaborativeModel, groups: Sequence[GroupSample], num_collaborators: int | None = None,
+                    only_adding: bool = False) -> tuple[APTable, APTable]:
+    """(ego alone with its own head, ego + collaborators through fusion) AP on each group's fused GT;
+    ``only_adding`` keeps the groups where collaborators see objects the ego cannot."""
     alone, fused = DetectionAccumulator(), DetectionAccumulator()
-    for g in groups:
+    for g in (g for g in groups if adds_objects(g) or not only_adding):
         maps = [model.detector.encode(v.points) for v in g.views]
         k = len(maps) - 1 if num_collaborators is None else min(num_collaborators, len(maps) - 1)
         d0 = model.detector.decode(maps[0])
@@ -250,7 +257,10 @@ def train_collaborative(cfg: CollabTrainConfig, progress: bool = True) -> tuple[
                                   **{k: round(v.item(), 5) for k, v in losses.items()}}) + "\n")
             log.flush()
     alone, fused = evaluate_fusion(model, val)
-    metrics = {"ego_alone": alone.as_dict(), "fused": fused.as_dict()}
+    alone_add, fused_add = evaluate_fusion(model, val, only_adding=True)
+    metrics = {"ego_alone": alone.as_dict(), "fused": fused.as_dict(),
+               "ego_alone_where_collaborators_add": alone_add.as_dict(),
+               "fused_where_collaborators_add": fused_add.as_dict()}
     log.write(json.dumps({"step": cfg.steps, "val": metrics}) + "\n")
     log.close()
     return model.eval(), metrics, run
