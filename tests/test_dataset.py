@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_in_fresh_process
 
 from hydra_env.data import DatasetConfig, DatasetFileError, Frame, SyntheticDataset, write_dataset
 from hydra_env.data.storage import frame_to_arrays
@@ -119,15 +118,10 @@ def test_deterministic_and_order_independent():
 
 
 def test_identical_across_processes(dataset: SyntheticDataset):
-    code = (
-        "import sys; sys.path.insert(0, %r);"
-        "from tests.test_dataset import SMALL, frame_digest;"
-        "from hydra_env.data import SyntheticDataset;"
-        "print(frame_digest(SyntheticDataset(SMALL).frame(1, 1)))"
-    ) % str(Path(__file__).resolve().parents[1])
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={"PYTHONHASHSEED": "123", "PATH": ""})
-    assert out.stdout.strip() == frame_digest(dataset.frame(1, 1))
+    code = ("from tests.test_dataset import SMALL, frame_digest;"
+            "from hydra_env.data import SyntheticDataset;"
+            "print(frame_digest(SyntheticDataset(SMALL).frame(1, 1)))")
+    assert run_in_fresh_process(code, "123") == frame_digest(dataset.frame(1, 1))
 
 
 def test_disk_round_trip_is_identical(dataset: SyntheticDataset, disk_root: Path):

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import io
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_in_fresh_process
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -100,15 +98,10 @@ def test_same_seed_same_arrays_different_seed_different_scene(default_runs):
 
 
 def test_identical_across_processes(default_runs):
-    code = (
-        "import sys; sys.path.insert(0, %r);"
-        "from tests.test_scenario import digest;"
-        "from hydra_env.world.scenario import ScenarioGenerator;"
-        "print(digest(ScenarioGenerator().generate(5)))"
-    ) % str(Path(__file__).resolve().parents[1])
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={"PYTHONHASHSEED": "987", "PATH": ""})
-    assert out.stdout.strip() == digest(default_runs[5][0])
+    code = ("from tests.test_scenario import digest;"
+            "from hydra_env.world.scenario import ScenarioGenerator;"
+            "print(digest(ScenarioGenerator().generate(5)))")
+    assert run_in_fresh_process(code, "987") == digest(default_runs[5][0])
 
 
 # -- data model ---------------------------------------------------------------------------------

@@ -155,9 +155,6 @@ def _focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, 
     return -(pos_loss.sum() + neg_loss.sum()) / num_pos
 
 
-REG_WEIGHTS = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)  # dx dy z logl logw logh sin2 cos2
-
-
 def head_loss(outputs: torch.Tensor, targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Heatmap focal loss + L1 regression + direction BCE at the object centres; ``total`` sums them."""
     b, c, h, w = outputs.shape
@@ -168,8 +165,7 @@ def head_loss(outputs: torch.Tensor, targets: dict[str, torch.Tensor]) -> dict[s
     mask = targets["mask"].unsqueeze(-1).float()
     num = mask.sum().clamp(min=1.0)
     reg_t = targets["regression"]
-    weights = torch.tensor(REG_WEIGHTS, dtype=outputs.dtype)
-    reg_loss = (torch.abs(gathered[..., :8] - reg_t[..., :8]) * mask * weights).sum() / num
+    reg_loss = (torch.abs(gathered[..., :8] - reg_t[..., :8]) * mask).sum() / num
     dir_loss = (F.binary_cross_entropy_with_logits(gathered[..., 8:], reg_t[..., 8:], reduction="none")
                 * mask).sum() / num
     total = heat_loss + reg_loss + 0.2 * dir_loss

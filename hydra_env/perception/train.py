@@ -101,7 +101,6 @@ def _load_checkpoint(path: Path, config: TrainConfig, model: Detector, optim: to
 
 def train_detector(config: TrainConfig, resume: bool = True, progress: bool = True) -> tuple[Detector, APTable, Path]:
     """Train (or resume) a run; returns the model, its final validation table and the run folder."""
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     run = Path(config.out_dir) / config.run_name
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(asdict(config), indent=1))
