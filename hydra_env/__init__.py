@@ -8,3 +8,23 @@ __version__ = "0.1.0"
 
 CLASS_NAMES: tuple[str, ...] = ("vehicle", "pedestrian", "truck")
 """Detection classes in label order (V2X-Real super-classes)."""
+
+
+def parallel_env(preset: str = "latent", pose_noise: float = 0.0, seed: int | None = None,
+                 render_mode: str | None = None, config=None, source=None, **overrides):  # noqa: ANN001, ANN201
+    """The benchmark as a PettingZoo ``ParallelEnv``.
+
+    ``preset`` is ``latent`` (E_P + H_P + X_P + X_P), ``arch`` (E_P + H_P + X_S + X_V) or ``churn``
+    (agents of random kinds arriving and leaving); ``pose_noise`` is the paper's sigma (metres and
+    degrees) on every collaborator's reported pose; other keywords override ``EnvConfig`` fields.
+    A full ``config`` (an :class:`hydra_env.config.EnvConfig`) replaces preset and overrides;
+    ``source`` serves frames from another :class:`hydra_env.data.FrameSource` (e.g. a dataset on
+    disk). ``seed`` seeds the first ``reset`` (later resets continue the same generator).
+    """
+    from hydra_env.config import make_config
+    from hydra_env.env.parallel_env import HydraParallelEnv
+
+    if config is not None and overrides:
+        raise ValueError(f"pass either config or EnvConfig overrides, not both; got overrides {sorted(overrides)}")
+    cfg = config if config is not None else make_config(preset, pose_noise, **overrides)
+    return HydraParallelEnv(cfg, source=source, render_mode=render_mode, seed=seed)

@@ -131,6 +131,9 @@ def _cmd_train_zoo(args: argparse.Namespace) -> int:
         command = (f"hydra-env train --arch {spec.arch} --domain {spec.domain} --seed {spec.seed} --steps {args.steps} "
                    f"--batch-size {args.batch_size} --train-sequences {args.train_sequences} --save-to-zoo")
         _train_and_save(_train_config(args, spec.arch, spec.domain, spec.seed, name), args, command)
+        if spec.collaborative:
+            joint = argparse.Namespace(**{**vars(args), "arch": spec.arch, "domain": spec.domain, "seed": spec.seed})
+            _cmd_train_collaborative(joint, name)
     return 0
 
 
@@ -166,6 +169,13 @@ def _add_training_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-resume", action="store_true", help="start over even if the run has a checkpoint")
     p.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder to save into (default: the package's)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _add_collab_steps(p: argparse.ArgumentParser) -> None:
+    from hydra_env.perception.train_config import COLLAB_STEPS
+
+    p.add_argument("--collab-steps", type=_positive_int, default=COLLAB_STEPS,
+                   help=f"steps of the joint training with the fusion net (default {COLLAB_STEPS})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -220,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--collaborative", action="store_true",
                        help="fine-tune the zoo model NAME jointly with a fresh pyramid fusion net on multi-agent "
                        "samples and save both to the zoo (the ego's collaborative model)")
-    train.add_argument("--collab-steps", type=_positive_int, default=600, help="steps of --collaborative (default 600)")
+    _add_collab_steps(train)
     _add_training_options(train)
     train.set_defaults(func=_cmd_train)
 
@@ -231,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train_zoo.add_argument("--only", nargs="+", default=None, help="train only these zoo names")
     _add_training_options(train_zoo)
+    _add_collab_steps(train_zoo)
     train_zoo.set_defaults(func=_cmd_train_zoo, save_to_zoo=True)
 
     zoo_cmd = sub.add_parser("zoo", help="list the model zoo with each model's validation AP",

@@ -100,3 +100,18 @@ def test_zoo_round_trip_of_the_collaborative_model(tmp_path: Path, frame, model)
     np.testing.assert_allclose(loaded.fuse(maps[0], maps[1:], g.rel_poses).boxes,
                                model.fuse(maps[0], maps[1:], g.rel_poses).boxes, atol=1e-6)
     assert torch.equal(single.encode(g.views[0].points), maps[0])
+
+
+def test_warm_start_makes_local_decoding_equal_the_detector(frame):
+    torch.manual_seed(1)
+    model = CollaborativeModel(Detector.create("pp-test", "pointpillars", "d0", 0))
+    views = [group_sample(frame, a, [], "d0", GRID).views[0] for a in range(min(3, frame.num_agents))]
+    model.warm_start([v.points for v in views])
+    for v in views:
+        f = model.detector.encode(v.points)
+        own = model.detector.decode(f, score_threshold=0.05)
+        local = model.local_decode(f, model.info, score_threshold=0.05)
+        assert len(own.boxes) > 0
+        np.testing.assert_allclose(local.scores, own.scores, atol=1e-4)
+        np.testing.assert_allclose(local.boxes, own.boxes, atol=1e-3)
+        np.testing.assert_array_equal(local.labels, own.labels)

@@ -189,3 +189,19 @@ def test_cli_help_for_every_subcommand():
         with pytest.raises(SystemExit) as exc:
             parser.parse_args([name, "--help"])
         assert exc.value.code == 0
+
+
+def test_lazy_scan_and_truth_match_the_full_frame():
+    ds = SyntheticDataset(DatasetConfig(seed=5, num_sequences=1, num_frames=3, domains=("d0", "d2")))
+    full = ds.frame(0, 2)
+    truth = ds.truth(0, 2)
+    assert truth.scans == {} and np.array_equal(truth.object_boxes, full.object_boxes)
+    for a in reversed(range(full.num_agents)):  # any order: scans are seeded per (frame, agent, domain)
+        for d in ("d2", "d0"):
+            lazy = ds.scan(0, 2, a, d)
+            assert np.array_equal(lazy.points, full.scan(a, d).points)
+            assert np.array_equal(lazy.hit_ids, full.scan(a, d).hit_ids)
+    with pytest.raises(KeyError, match="d1"):
+        ds.scan(0, 2, 0, "d1")
+    with pytest.raises(IndexError, match="agent index 99"):
+        ds.scan(0, 2, 99, "d0")

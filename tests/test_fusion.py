@@ -444,3 +444,22 @@ def test_fusion_rejects_bad_inputs(fusion: PyramidFusion) -> None:
         fusion(torch.zeros(2, 64, 120, 120), torch.ones(1, 1, 120, 120))
     with pytest.raises(ValueError):
         PyramidFusion(64, BEVGrid(cell=0.8), strides=(1, 2, 7))
+
+
+def test_init_identity_makes_a_lone_agent_pass_through() -> None:
+    torch.manual_seed(3)
+    fusion = PyramidFusion(8, BEVGrid(cell=4.0), channels=(8, 8, 16))
+    maps = torch.relu(torch.randn(5, 8, 24, 24) * 2.0 + 0.5)  # encoder maps end in a ReLU
+    fusion.init_identity(maps)
+    fusion.eval()
+    with torch.no_grad():
+        for m in maps:
+            torch.testing.assert_close(fusion(m[None]).fused, m[None], atol=1e-5, rtol=1e-5)
+    fusion.train()  # batch statistics of the calibration batch are the calibration statistics
+    out = fusion(list(maps[:, None])).fused
+    torch.testing.assert_close(out, maps, atol=1e-4, rtol=1e-4)
+    # the coarse scales start switched off but still learn: their shrink slices get gradients
+    out.sum().backward()
+    assert all(float(conv.weight.grad.abs().sum()) > 0 for conv in fusion.shrink[1:])
+    with pytest.raises(ValueError, match=r"\(N, 8, H, W\)"):
+        fusion.init_identity(maps[:, :4])

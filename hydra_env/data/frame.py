@@ -125,6 +125,16 @@ class FrameSource(ABC):
     def layout(self, sequence: int) -> RoadLayout:
         """Road layout of ``sequence`` (what :func:`hydra_env.data.render.render_frame` draws)."""
 
+    def truth(self, sequence: int, index: int) -> Frame:
+        """Frame ``index`` of ``sequence`` without scans needed (objects, agents, poses); a source
+        that can skip the LiDAR (the generator) overrides this, the default is :meth:`frame`."""
+        return self.frame(sequence, index)
+
+    def scan(self, sequence: int, index: int, agent: int, domain: str) -> LidarScan:
+        """One agent's scan in one domain, equal to ``frame(sequence, index).scan(agent, domain)``;
+        sources that can produce it alone override this (the environment scans lazily)."""
+        return self.frame(sequence, index).scan(agent, domain)
+
     @property
     def num_sequences(self) -> int:
         return int(self.config.num_sequences)

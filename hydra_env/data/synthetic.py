@@ -83,6 +83,7 @@ class SyntheticDataset(FrameSource):
         self.config = replace(config or DatasetConfig(), **overrides)
         self._generator = ScenarioGenerator(self.config.scenario)
         self._scenario = lru_cache(maxsize=4)(self._make_scenario)
+        self._parts = lru_cache(maxsize=8)(self._make_parts)
 
     # -- access ------------------------------------------------------------------------------
     def scenario_seed(self, sequence: int) -> int:
@@ -100,32 +101,15 @@ class SyntheticDataset(FrameSource):
 
     def frame(self, sequence: int, index: int) -> Frame:
         """Frame ``index`` of ``sequence``, with every agent scanned in every configured domain."""
+        truth = self.truth(sequence, index)
+        scans = {d: tuple(self.scan(sequence, index, a, d) for a in range(truth.num_agents))
+                 for d in self.config.domains}
+        return replace(truth, scans=scans)
+
+    def truth(self, sequence: int, index: int) -> Frame:
+        """Frame ``index`` of ``sequence`` without scans (no ray casting): objects, agents, poses."""
         self._check_index(sequence, index)
         sc = self.scenario(sequence)
-        scene = sc.boxes_at(index)
-        parts, owner = object_parts(scene.boxes, scene.labels)  # two-box vehicles: front != back
-        part_ids, part_reflectivity = scene.ids[owner], scene.reflectivity[owner]
-        scans: dict[str, tuple[LidarScan, ...]] = {}
-        for domain in self.config.domains:
-            spec = get_domain(domain)
-            per_agent = []
-            for a in range(sc.num_agents):
-                x, y, yaw = sc.agent_poses[index, a]
-                rng = np.random.default_rng([self.config.seed, sequence, index, a, _domain_key(domain)])
-                own = sc.agent_object_index[a]
-                exclude = sc.object_ids[own : own + 1] if own >= 0 else np.zeros(0, dtype=np.int64)
-                per_agent.append(
-                    cast_scan(
-                        spec,
-                        np.array([x, y, sc.agent_sensor_heights[a], yaw]),
-                        parts,
-                        part_ids,
-                        rng,
-                        reflectivity=part_reflectivity,
-                        exclude_ids=exclude,
-                    )
-                )
-            scans[domain] = tuple(per_agent)
         return Frame(
             sequence=sequence,
             index=index,
@@ -139,8 +123,24 @@ class SyntheticDataset(FrameSource):
             agent_types=np.asarray(sc.agent_types).astype(str),
             agent_poses=sc.agent_poses[index].copy(),
             agent_sensor_heights=sc.agent_sensor_heights.astype(np.float64),
-            scans=scans,
         )
+
+    def scan(self, sequence: int, index: int, agent: int, domain: str) -> LidarScan:
+        """Agent index ``agent``'s scan at frame ``index`` in ``domain`` (cast on demand; seeded by
+        (dataset seed, sequence, frame, agent, domain), so it never depends on what else was cast)."""
+        self._check_index(sequence, index)
+        if domain not in self.config.domains:
+            raise KeyError(f"domain {domain!r} is not in this dataset's domains {self.config.domains}")
+        sc = self.scenario(sequence)
+        if not 0 <= agent < sc.num_agents:
+            raise IndexError(f"agent index {agent} out of range [0, {sc.num_agents}) in sequence {sequence}")
+        parts, part_ids, part_reflectivity = self._parts(sequence, index)
+        x, y, yaw = sc.agent_poses[index, agent]
+        rng = np.random.default_rng([self.config.seed, sequence, index, agent, _domain_key(domain)])
+        own = sc.agent_object_index[agent]
+        exclude = sc.object_ids[own : own + 1] if own >= 0 else np.zeros(0, dtype=np.int64)
+        return cast_scan(get_domain(domain), np.array([x, y, sc.agent_sensor_heights[agent], yaw]), parts, part_ids,
+                         rng, reflectivity=part_reflectivity, exclude_ids=exclude)
 
     # -- disk --------------------------------------------------------------------------------
     @classmethod
@@ -153,3 +153,9 @@ class SyntheticDataset(FrameSource):
     # -- internals ---------------------------------------------------------------------------
     def _make_scenario(self, sequence: int) -> Scenario:
         return self._generator.generate(self.scenario_seed(sequence))
+
+    def _make_parts(self, sequence: int, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ray-casting geometry of a frame: two-box vehicles (front != back), their ids and reflectivity."""
+        scene = self.scenario(sequence).boxes_at(index)
+        parts, owner = object_parts(scene.boxes, scene.labels)
+        return parts, scene.ids[owner], scene.reflectivity[owner]

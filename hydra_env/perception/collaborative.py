@@ -37,6 +37,7 @@ from hydra_env.perception.fusion import PyramidFusion, foreground_loss
 from hydra_env.perception.grid import BEVGrid
 from hydra_env.perception.head import CenterHead, build_targets, collate_targets, decode_head, head_loss
 from hydra_env.perception.samples import DetectionSample, agent_sample
+from hydra_env.perception.train_config import COLLAB_STEPS
 from hydra_env.perception.types import Detections, ModelInfo
 from hydra_env.perception.warp import warp_mask, warp_to_ego
 
@@ -59,6 +60,18 @@ class CollaborativeModel(nn.Module):
     @property
     def info(self) -> ModelInfo:
         return self.detector.info
+
+    @torch.no_grad()
+    def warm_start(self, points: Sequence[np.ndarray]) -> None:
+        """Make the collaborative path start as the detector: the fusion net the identity for a lone
+        agent (its BN calibrated on the maps of ``points``, a few base-frame scans) and the fused
+        head a copy of the single-agent head. Joint training then only has to learn to fuse."""
+        was_training = self.training
+        self.eval()
+        features = torch.cat([self.detector.encode(p)[None] for p in points])
+        self.fusion.init_identity(features)
+        self.fused_head.load_state_dict(self.detector.head.state_dict())
+        self.train(was_training)
 
     def fused_outputs(self, features: list[torch.Tensor], rel_poses: list[np.ndarray]) -> tuple[torch.Tensor, list]:
         """Training path: per sample ``features (N, C, H, W)`` (ego first, each in its own frame) and
@@ -158,7 +171,7 @@ class CollabTrainConfig:
     base: str = "pp-d0-s0"
     """Zoo name of the single-agent detector to start from (and to overwrite with the result)."""
     domain: str = "d0"
-    steps: int = 600
+    steps: int = COLLAB_STEPS
     batch_size: int = 2
     lr: float = 1e-3
     train_sequences: int = 24
@@ -221,7 +234,8 @@ def evaluate_fusion(model: CollaborativeModel, groups: Sequence[GroupSample], nu
 
 
 def train_collaborative(cfg: CollabTrainConfig, progress: bool = True) -> tuple[CollaborativeModel, dict, Path]:
-    """Fine-tune the zoo model ``cfg.base`` jointly with a fresh fusion net; returns model, metrics, run."""
+    """Fine-tune the zoo model ``cfg.base`` jointly with a fusion net warm-started as the identity
+    (:meth:`CollaborativeModel.warm_start`); returns model, metrics, run."""
     from hydra_env.perception import zoo
 
     torch.manual_seed(cfg.seed)
@@ -239,6 +253,7 @@ def train_collaborative(cfg: CollabTrainConfig, progress: bool = True) -> tuple[
     val = group_samples(DatasetConfig(seed=VAL_DATA_SEED, num_sequences=cfg.val_sequences, num_frames=30,
                                       domains=(cfg.domain,)), cfg.domain, grid, cfg.frame_stride, rng,
                         progress=progress)
+    model.warm_start([train[i].views[0].points for i in rng.choice(len(train), size=min(32, len(train)), replace=False)])
     optim = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-2)
     sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.1)
     log = (run / "log.jsonl").open("w")

@@ -219,6 +219,33 @@ class PyramidFusion(nn.Module):
     def out_channels(self) -> int:
         return self.in_channels
 
+    @torch.no_grad()
+    def init_identity(self, features: torch.Tensor) -> None:
+        """Start as the identity for a lone agent: fused map == its (non-negative) input map.
+
+        Scale 0 is the input map itself, so the shrink's scale-0 slice becomes the identity, the
+        coarser slices zero, and the output BN's affine map undoes its normalisation with the
+        per-channel mean and std of ``features (N, C, H, W)`` (a batch of real encoder maps, which
+        end in a ReLU). Then a head copied from the single-agent detector decodes the fused map
+        exactly as the detector does, and joint training starts from the detector's accuracy
+        instead of a random fused head.
+        """
+        if self.stages[0].project is not None or len(self.stages[0].blocks):
+            raise ValueError("init_identity: scale 0 must be the input map itself (no projection, no blocks)")
+        if features.ndim != 4 or features.shape[1] != self.in_channels:
+            raise ValueError(f"init_identity: features must be (N, {self.in_channels}, H, W); got {tuple(features.shape)}")
+        eye = torch.eye(self.in_channels, dtype=self.shrink[0].weight.dtype)
+        self.shrink[0].weight.copy_(eye.view(self.in_channels, self.in_channels, 1, 1))
+        for conv in self.shrink[1:]:
+            conv.weight.zero_()
+        var, mean = torch.var_mean(features.double(), dim=(0, 2, 3), correction=0)
+        bn = self.shrink_norm
+        std = torch.sqrt(var + bn.eps)
+        bn.weight.copy_(std)
+        bn.bias.copy_(mean)
+        bn.running_mean.copy_(mean)
+        bn.running_var.copy_(var)
+
     def forward(
         self,
         features: torch.Tensor | Sequence[torch.Tensor],

@@ -14,8 +14,9 @@ Here (CPU budget of ~22 ms per scan, pure-PyTorch sparse convs from :mod:`.spars
   subm 3^3 6->16 @0.2 m (15 x 480 x 480) | conv 2^3/s2 16->32, subm 3^3 32->32 @0.4 m (8 x 240^2) |
   conv 2^3/s2 32->48, subm 3^3 48->48 @0.8 m (4 x 120^2) | conv (4,1,1)/(4,1,1) 48->64 (height
   compression: the 4 z bins of each occupied cell -> 64 channels) -> BEV 64 x 120 x 120;
-* RPN: the BEV map (stride 1) and a stride-2 branch (2x2/s2 64->48, 3x3 48->48 at 60 x 60,
-  2x2/s2 transposed up 48->64), concatenated: ``F`` = 128 channels at 0.8 m (120 x 120).
+* RPN: the BEV map (stride 1), a stride-2 branch (2x2/s2 64->48, 3x3 48->48 at 60 x 60,
+  2x2/s2 transposed up 48->32) and a stride-4 branch (2x2/s2 48->48, 3x3 48->48 at 30 x 30,
+  4x4/s4 transposed up 48->32), concatenated: ``F`` = 128 channels at 0.8 m (120 x 120).
 
 The down-sampling convs use kernel = stride (2, not SECOND's 3x3x3/s2) and the RPN has no dense
 3x3 conv at 120 x 120: on two CPU cores those would each cost more than the whole sparse stage.
@@ -101,30 +102,39 @@ class SecondMiddleEncoder(nn.Module):
 
 
 class SecondRPN(nn.Module):
-    """SECOND's RPN, small: the BEV map itself (stride 1) and a stride-2 branch, upsampled, concatenated.
+    """SECOND's RPN, small: the BEV map itself (stride 1), a stride-2 and a stride-4 branch, upsampled, concatenated.
 
     The stride-1 branch is the height-compressed sparse map (its 1x1 mixing is the middle encoder's
-    last conv, on occupied cells only); the stride-2 branch (2x2/s2 down, 3x3, 2x2/s2 transposed up
-    at 60 x 60) carries context across empty cells. Dense 3x3 convs at 120 x 120 would cost ~5 ms
-    each on the CPU budget.
+    last conv, on occupied cells only); the stride-2 branch (2x2/s2 down, 3x3 at 60 x 60) carries
+    context across empty cells and the stride-4 branch (2x2/s2 down from it, 3x3 at 30 x 30, 3.2 m
+    cells) sees a whole truck (up to 12 m), without which truck length regresses to the class mean.
+    Dense 3x3 convs at 120 x 120 would cost ~5 ms each on the CPU budget.
     """
 
     def __init__(self, in_channels: int, channels: int = 64, up_channels: int = 64) -> None:
         super().__init__()
         self.block2 = nn.Sequential(ConvBNReLU2d(in_channels, channels, kernel_size=2, stride=2),
                                     ConvBNReLU2d(channels, channels))
-        self.up2 = ConvBNReLU2d(channels, up_channels, kernel_size=2, stride=2, transposed=True)
+        self.block3 = nn.Sequential(ConvBNReLU2d(channels, channels, kernel_size=2, stride=2),
+                                    ConvBNReLU2d(channels, channels))
+        half = up_channels // 2
+        self.up2 = ConvBNReLU2d(channels, half, kernel_size=2, stride=2, transposed=True)
+        self.up3 = ConvBNReLU2d(channels, up_channels - half, kernel_size=4, stride=4, transposed=True)
         self.out_channels = in_channels + up_channels
 
     def forward(self, x: Tensor) -> Tensor:
         """``(B, C_in, H, W)`` BEV map -> ``F`` ``(B, C_in + up_channels, H, W)``."""
-        return torch.cat([x, self.up2(self.block2(x))], dim=1)
+        x2 = self.block2(x)
+        return torch.cat([x, self.up2(x2), self.up3(self.block3(x2))], dim=1)
 
     def forward_into(self, out: Tensor) -> Tensor:
-        """Inference: ``out[:, :C_in]`` already holds the BEV map; the up-sampled branch is written
+        """Inference: ``out[:, :C_in]`` already holds the BEV map; the up-sampled branches are written
         into ``out[:, C_in:]`` (no concatenation copy). Same numbers as :meth:`forward`."""
-        c_in = out.shape[1] - self.up2.bn.num_features
-        self.up2(self.block2(out[:, :c_in]), out=out[:, c_in:])
+        c2, c3 = self.up2.bn.num_features, self.up3.bn.num_features
+        c_in = out.shape[1] - c2 - c3
+        x2 = self.block2(out[:, :c_in])
+        self.up2(x2, out=out[:, c_in:c_in + c2])
+        self.up3(self.block3(x2), out=out[:, c_in + c2:])
         return out
 
 

@@ -14,8 +14,9 @@ Here (CPU budget of ~22 ms per scan):
 * VFE(8 -> 32) [linear 8 -> 16], VFE(32 -> 64) [linear 32 -> 32], FCN 64 -> 64, voxel max;
 * middle: one sparse conv, kernel = stride = (2, 3, 3), 64 -> 64: collapses z and downsamples
   x/y by 3 (0.4 m -> 1.2 m, 80 x 80); each voxel feeds exactly one BEV cell;
-* RPN: a stride-1 block (3x3, 64 -> 48) and a stride-2 block (3x3/s2 64 -> 96, 3x3 96 -> 96 at
-  40 x 40, 2x2/s2 transposed up 96 -> 48), concatenated: ``F`` = 96 channels at 1.2 m (80 x 80).
+* RPN: a stride-1 block (3x3, 64 -> 48), a stride-2 block (3x3/s2 64 -> 96, 3x3 96 -> 96 at
+  40 x 40, 2x2/s2 transposed up 96 -> 24) and a stride-4 block (3x3/s2 96 -> 96, 3x3 at 20 x 20,
+  4x4/s4 transposed up 96 -> 24), concatenated: ``F`` = 96 channels at 1.2 m (80 x 80).
 
 Resolution and channels differ from PointPillars (64 @ 0.8 m) and SECOND (128 @ 0.8 m) on
 purpose: architecture heterogeneity means feature maps differ in both.
@@ -111,20 +112,29 @@ class VoxelFeatureEncoder(nn.Module):
 
 
 class VoxelNetRPN(nn.Module):
-    """VoxelNet's RPN, small: a stride-1 block and a stride-2 block (upsampled), concatenated."""
+    """VoxelNet's RPN, small: a stride-1 block, a stride-2 and a stride-4 block (upsampled), concatenated.
+
+    The stride-4 block (4.8 m cells at 20 x 20) lets the head see a whole truck; without it truck
+    length regresses to the class mean.
+    """
 
     def __init__(self, in_channels: int, out_channels: int = 96, mid_channels: int = 96) -> None:
         super().__init__()
         half = out_channels // 2
+        quarter = (out_channels - half) // 2
         self.block1 = ConvBNReLU2d(in_channels, half)
         self.block2 = nn.Sequential(ConvBNReLU2d(in_channels, mid_channels, stride=2),
                                     ConvBNReLU2d(mid_channels, mid_channels))
-        self.up2 = ConvBNReLU2d(mid_channels, out_channels - half, kernel_size=2, stride=2, transposed=True)
+        self.block3 = nn.Sequential(ConvBNReLU2d(mid_channels, mid_channels, stride=2),
+                                    ConvBNReLU2d(mid_channels, mid_channels))
+        self.up2 = ConvBNReLU2d(mid_channels, quarter, kernel_size=2, stride=2, transposed=True)
+        self.up3 = ConvBNReLU2d(mid_channels, out_channels - half - quarter, kernel_size=4, stride=4, transposed=True)
         self.out_channels = out_channels
 
     def forward(self, x: Tensor) -> Tensor:
         """``(B, C_in, 80, 80)`` BEV map -> ``F`` ``(B, out_channels, 80, 80)``."""
-        return torch.cat([self.block1(x), self.up2(self.block2(x))], dim=1)
+        x2 = self.block2(x)
+        return torch.cat([self.block1(x), self.up2(x2), self.up3(self.block3(x2))], dim=1)
 
 
 class VoxelNetEncoder(BEVEncoder):

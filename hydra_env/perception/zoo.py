@@ -21,11 +21,21 @@ from safetensors.torch import load_file, save_file
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.types import ModelInfo
 
-__all__ = ["ZOO_DIR", "ZOO_SPECS", "ModelCard", "ZooError", "ZooSpec", "available", "card", "load",
+__all__ = ["ZOO_DIR", "ZOO_ENV_VAR", "ZOO_SPECS", "zoo_root", "ModelCard", "ZooError", "ZooSpec", "available", "card", "load",
            "load_collaborative", "save"]
 
 ZOO_DIR = Path(__file__).resolve().parent / "weights"
 """Where the shipped weights and cards live (package data)."""
+ZOO_ENV_VAR = "HYDRA_ENV_ZOO"
+"""Environment variable naming another default zoo folder (e.g. your own retrained models)."""
+
+
+def zoo_root(root: str | os.PathLike[str] | None = None) -> Path:
+    """``root`` if given, else ``$HYDRA_ENV_ZOO`` if set, else the shipped zoo."""
+    if root is not None:
+        return Path(root)
+    env = os.environ.get(ZOO_ENV_VAR)
+    return Path(env) if env else ZOO_DIR
 
 
 @dataclass(frozen=True)
@@ -36,10 +46,12 @@ class ZooSpec:
     domain: str
     seed: int
     role: str  # the agent kind it plays in the paper's settings
+    collaborative: bool = False  # also jointly trained with the ego's fusion net (hydra-env train --collaborative)
 
 
 ZOO_SPECS: dict[str, ZooSpec] = {
-    "pp-d0-s0": ZooSpec("pointpillars", "d0", 0, "E_P / H_P: the ego and its homogeneous collaborators"),
+    "pp-d0-s0": ZooSpec("pointpillars", "d0", 0, "E_P / H_P: the ego and its homogeneous collaborators",
+                        collaborative=True),
     "pp-d1-s1": ZooSpec("pointpillars", "d1", 1, "X_P: PointPillars trained independently on domain d1"),
     "pp-d2-s2": ZooSpec("pointpillars", "d2", 2, "X_P: PointPillars trained independently on domain d2"),
     "pp-d0-s7": ZooSpec("pointpillars", "d0", 7, "X_P: the ego's domain, another seed only (hardest latent case)"),
@@ -83,13 +95,13 @@ def _paths(name: str, root: Path) -> tuple[Path, Path]:
 
 def available(root: str | os.PathLike[str] | None = None) -> list[str]:
     """Names of the models whose weights and card are present."""
-    base = Path(root) if root is not None else ZOO_DIR
+    base = zoo_root(root)
     return sorted(p.stem for p in base.glob("*.json") if (base / f"{p.stem}.safetensors").exists())
 
 
 def card(name: str, root: str | os.PathLike[str] | None = None) -> ModelCard:
     """The card of zoo model ``name``."""
-    base = Path(root) if root is not None else ZOO_DIR
+    base = zoo_root(root)
     _, card_path = _paths(name, base)
     if not card_path.exists():
         known = available(base)
@@ -127,7 +139,7 @@ def _load_into(module: Any, state: dict[str, Any], name: str, path: Path) -> Non
 
 def load(name: str, root: str | os.PathLike[str] | None = None) -> Detector:
     """The trained detector ``name`` in eval mode; its weights' sha256 must match the card."""
-    meta, state, path = _verified_state(name, Path(root) if root is not None else ZOO_DIR)
+    meta, state, path = _verified_state(name, zoo_root(root))
     model = Detector(meta.info)
     _load_into(model, {k: v for k, v in state.items() if not k.startswith(_COLLAB_PREFIXES)}, name, path)
     return model.eval()
@@ -137,7 +149,7 @@ def load_collaborative(name: str = "pp-d0-s0", root: str | os.PathLike[str] | No
     """The ego's :class:`~hydra_env.perception.collaborative.CollaborativeModel` (detector + fusion)."""
     from hydra_env.perception.collaborative import CollaborativeModel
 
-    meta, state, path = _verified_state(name, Path(root) if root is not None else ZOO_DIR)
+    meta, state, path = _verified_state(name, zoo_root(root))
     if meta.collaborative is None or not any(k.startswith(_COLLAB_PREFIXES) for k in state):
         raise ZooError(f"zoo model {name!r} ships no fusion net (train it with `hydra-env train-collab`): {path}")
     model = CollaborativeModel(Detector(meta.info))
@@ -153,7 +165,7 @@ def save(model: Any, validation_ap: dict[str, Any], training_command: str,
          root: str | os.PathLike[str] | None = None, collaborative: dict[str, Any] | None = None) -> ModelCard:
     """Write a Detector (or a CollaborativeModel, with ``collaborative`` metadata) as
     ``<name>.safetensors`` + ``<name>.json`` into the zoo folder."""
-    base = Path(root) if root is not None else ZOO_DIR
+    base = zoo_root(root)
     base.mkdir(parents=True, exist_ok=True)
     weights_path, card_path = _paths(model.info.name, base)
     state = {k.removeprefix("detector."): v.detach().contiguous() for k, v in model.state_dict().items()}

@@ -1,0 +1,100 @@
+"""Speed of the environment: env steps per second, cold and warm cache, and where warm time goes.
+
+Run: ``python benchmarks/bench_env.py [--preset latent] [--frames 20] [--threads 2] [--json]``
+with hydra-env installed (or ``PYTHONPATH=.``).
+
+Plays one episode of ``--frames`` frames with every collaborator routed INTERMEDIATE (the most
+expensive plan), first with an empty perception cache (cold: LiDAR, every agent's encode/decode and
+the ego's local decodings are computed) and then ``--repeats`` times again with the same seed
+(warm: those come from the cache; only the action-dependent fusion, late fusion and scoring run).
+Prints steps/s (median over warm episodes), the share of warm-step time spent outside the neural
+networks (everything but the fusion net's forward: NMS/decoding, late fusion, ground truth, AP,
+observation packing, bookkeeping) and the cache's size in entries and MB.
+Targets (issue 4): >= 15 warm and >= 3 cold steps/s, outside-NN share < 30 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import hydra_env  # noqa: E402
+from hydra_env.data import DatasetConfig  # noqa: E402
+
+
+def play(env, seed: int) -> tuple[float, int]:  # noqa: ANN001
+    obs, _ = env.reset(seed=seed)
+    steps, t0 = 0, time.perf_counter()
+    while env.agents:
+        env.step({a: np.array([0, 0]) if a == "ego" else 2 for a in env.agents})
+        steps += 1
+    return time.perf_counter() - t0, steps
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="latent")
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    dataset = DatasetConfig(seed=args.seed, num_sequences=1, num_frames=args.frames, domains=("d0", "d1", "d2"))
+    env = hydra_env.parallel_env(args.preset, pose_noise=0.2, dataset=dataset)
+
+    # time inside the fusion net's forward (warp + pyramid fusion + fused head), the NN part of a warm step
+    model = env.perception.collaborative
+    inner = model.fused_outputs
+    nn_time = [0.0]
+
+    def timed(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        t0 = time.perf_counter()
+        out = inner(*a, **k)
+        nn_time[0] += time.perf_counter() - t0
+        return out
+
+    model.fused_outputs = timed  # instance attribute: only this benchmark's model is instrumented
+
+    cold_s, steps = play(env, args.seed)
+    warm, shares = [], []
+    for _ in range(args.repeats):
+        nn_time[0] = 0.0
+        dt, n = play(env, args.seed)
+        warm.append(n / dt)
+        shares.append(1.0 - nn_time[0] / dt)
+    stats = env.perception.cache.stats
+    result = {
+        "preset": args.preset, "frames": steps, "threads": args.threads,
+        "collaborators": len(env.last.routes),
+        "cold_steps_per_s": round(steps / cold_s, 2),
+        "warm_steps_per_s_median": round(statistics.median(warm), 2),
+        "warm_outside_nn_share_median": round(statistics.median(shares), 3),
+        "cache_entries": stats.entries, "cache_mb": round(stats.nbytes / 2**20, 1),
+        "cache_mb_per_frame": round(stats.nbytes / 2**20 / steps, 2),
+        "load_average": os.getloadavg()[0],
+    }
+    if args.json:
+        print(json.dumps(result))
+        return
+    print(f"{args.preset}: {steps} frames, all collaborators INTERMEDIATE, {args.threads} threads "
+          f"(load average {result['load_average']:.2f})")
+    print(f"  cold cache : {result['cold_steps_per_s']:6.2f} steps/s   (target >= 3)")
+    print(f"  warm cache : {result['warm_steps_per_s_median']:6.2f} steps/s   (target >= 15; median of {args.repeats})")
+    print(f"  warm time outside the neural networks: {100 * result['warm_outside_nn_share_median']:.1f} % (goal < 30 %)")
+    print(f"  cache: {stats.entries} entries, {result['cache_mb']} MB ({result['cache_mb_per_frame']} MB per frame)")
+
+
+if __name__ == "__main__":
+    main()

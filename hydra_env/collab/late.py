@@ -1,0 +1,43 @@
+"""Late fusion (OpenCOOD post-processing): project agents' boxes into the ego frame, rotated NMS.
+
+Per agent a score threshold, boxes mapped with ``T_ego<-agent``, everything stacked with the
+boxes already in the ego frame, then greedy class-agnostic rotated NMS at IoU 0.15; kept boxes are
+not averaged. OpenCOOD's 6 m size filter is not applied (it would delete every truck).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from hydra_env.geometry.iou import nms_bev
+from hydra_env.geometry.transforms import transform_boxes
+from hydra_env.perception.types import Detections
+
+__all__ = ["late_fusion", "project_detections"]
+
+
+def project_detections(detections: Detections, pose: np.ndarray) -> Detections:
+    """``detections`` of an agent mapped into the ego frame by its pose ``(x, y, yaw)`` there."""
+    if len(detections) == 0:
+        return detections
+    return Detections(transform_boxes(detections.boxes, np.asarray(pose, dtype=np.float64)),
+                      detections.scores, detections.labels)
+
+
+def late_fusion(base: Detections, others: Sequence[tuple[Detections, np.ndarray]], score_threshold: float = 0.2,
+                nms_iou: float = 0.15) -> Detections:
+    """``base`` (already in the ego frame, e.g. stage-1 boxes) plus each ``(detections, pose)`` of
+    ``others`` above ``score_threshold`` projected with ``pose``, merged by class-agnostic rotated
+    NMS; returned highest score first."""
+    parts = [base]
+    for dets, pose in others:
+        keep = dets.scores >= score_threshold
+        parts.append(project_detections(dets.select(keep), pose))
+    boxes = np.concatenate([p.boxes for p in parts]).reshape(-1, 7)
+    if len(boxes) == 0:
+        return Detections.empty()
+    merged = Detections(boxes, np.concatenate([p.scores for p in parts]).astype(np.float64),
+                        np.concatenate([p.labels for p in parts]).astype(np.int64))
+    return merged.select(nms_bev(merged.boxes, merged.scores, nms_iou))

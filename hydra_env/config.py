@@ -1,0 +1,237 @@
+"""Configuration of the environment: pose noise, agent kinds, churn, the env itself, paper presets.
+
+Every dataclass is frozen and validated on construction, so a bad value fails where it is written
+(with the field and value in the message), not deep inside a ``step``. Presets:
+
+* ``latent``: E_P + H_P + X_P (pp-d1-s1) + X_P (pp-d0-s7), three collaborators for the whole episode;
+* ``arch``: E_P + H_P + X_S (second-d0-s3) + X_V (voxelnet-d0-s4), likewise;
+* ``churn``: collaborators of random kinds arrive (Poisson) and leave (exponential lifetimes, or
+  when they drive out of communication range).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+from hydra_env.data.synthetic import DatasetConfig
+
+__all__ = ["AgentSpec", "ChurnConfig", "EnvConfig", "PRESETS", "PoseNoise", "make_config"]
+
+KINDS: tuple[str, ...] = ("E_P", "H_P", "X_P", "X_S", "X_V")
+"""Agent kinds in the paper's notation (see DESIGN.md)."""
+
+
+def _check(cond: bool, cls: str, name: str, value: Any, must: str) -> None:
+    if not cond:
+        raise ValueError(f"{cls}.{name} must be {must}; got {value!r}")
+
+
+def _finite_nonneg(cls: str, name: str, value: Any) -> None:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
+    _check(ok, cls, name, value, "a finite number >= 0")
+
+
+@dataclass(frozen=True)
+class PoseNoise:
+    """Noise on the poses non-ego agents report (CoAlign/HEAL convention).
+
+    x, y ~ N(0, pos_std) metres and yaw ~ N(0, rot_std) *degrees* (Laplace with scale = std if
+    ``distribution="laplace"``). ``model``: ``iid`` a fresh draw every frame, ``bias`` one draw per
+    agent for its whole stay (what OpenCOOD's reseeding produces), ``ar1`` temporally correlated
+    ``e_t = rho e_{t-1} + sqrt(1 - rho^2) eps_t`` (same marginal std).
+    """
+
+    pos_std: float = 0.0
+    rot_std: float = 0.0
+    distribution: Literal["gaussian", "laplace"] = "gaussian"
+    model: Literal["iid", "bias", "ar1"] = "iid"
+    rho: float = 0.9
+
+    def __post_init__(self) -> None:
+        _finite_nonneg("PoseNoise", "pos_std", self.pos_std)
+        _finite_nonneg("PoseNoise", "rot_std", self.rot_std)
+        _check(self.distribution in ("gaussian", "laplace"), "PoseNoise", "distribution", self.distribution,
+               "'gaussian' or 'laplace'")
+        _check(self.model in ("iid", "bias", "ar1"), "PoseNoise", "model", self.model, "'iid', 'bias' or 'ar1'")
+        _check(isinstance(self.rho, (int, float)) and 0.0 <= self.rho < 1.0, "PoseNoise", "rho", self.rho,
+               "in [0, 1)")
+
+    @classmethod
+    def sigma(cls, s: float, **kwargs: Any) -> PoseNoise:
+        """The paper's ``sigma``: pos_std = s metres and rot_std = s degrees."""
+        return cls(pos_std=s, rot_std=s, **kwargs)
+
+    @property
+    def is_zero(self) -> bool:
+        return self.pos_std == 0.0 and self.rot_std == 0.0
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """One kind of collaborator: its detector (a zoo name), sensor domain, pose noise, mix weight.
+
+    ``domain`` defaults to the model's training domain and ``pose_noise`` to the config's default;
+    ``weight`` is the relative probability of this kind in :attr:`ChurnConfig.mix`.
+    """
+
+    model: str
+    domain: str | None = None
+    pose_noise: PoseNoise | None = None
+    weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check(isinstance(self.model, str) and bool(self.model), "AgentSpec", "model", self.model, "a zoo model name")
+        if self.domain is not None:
+            from hydra_env.world.domains import DOMAINS
+
+            _check(self.domain in DOMAINS, "AgentSpec", "domain", self.domain, f"one of {sorted(DOMAINS)}")
+        _check(self.pose_noise is None or isinstance(self.pose_noise, PoseNoise), "AgentSpec", "pose_noise",
+               self.pose_noise, "a PoseNoise or None")
+        _check(isinstance(self.weight, (int, float)) and math.isfinite(self.weight) and self.weight > 0,
+               "AgentSpec", "weight", self.weight, "a finite number > 0")
+
+
+@dataclass(frozen=True)
+class ChurnConfig:
+    """Who collaborates, when: agents present at reset, Poisson arrivals, lifetimes, departures.
+
+    ``initial`` joins at reset, in order (while world entities in comm range are free).
+    ``arrival_rate`` is the expected number of arrivals per step, each of a kind drawn from ``mix``
+    by weight. ``mean_lifetime`` (steps, exponential) ends a stay; ``None`` keeps an agent until
+    the episode ends. ``leave_out_of_range`` ends it when the entity drives out of comm range.
+    ``pose_noise`` is the default of specs that do not set their own.
+    """
+
+    initial: tuple[AgentSpec, ...] = ()
+    mix: tuple[AgentSpec, ...] = ()
+    arrival_rate: float = 0.0
+    mean_lifetime: float | None = None
+    leave_out_of_range: bool = True
+    pose_noise: PoseNoise = field(default_factory=PoseNoise)
+
+    def __post_init__(self) -> None:
+        for name in ("initial", "mix"):
+            value = getattr(self, name)
+            _check(isinstance(value, tuple) and all(isinstance(a, AgentSpec) for a in value), "ChurnConfig", name,
+                   value, "a tuple of AgentSpec")
+        _finite_nonneg("ChurnConfig", "arrival_rate", self.arrival_rate)
+        _check(self.arrival_rate == 0 or bool(self.mix), "ChurnConfig", "mix", self.mix,
+               "non-empty when arrival_rate > 0")
+        if self.mean_lifetime is not None:
+            _check(isinstance(self.mean_lifetime, (int, float)) and math.isfinite(self.mean_lifetime)
+                   and self.mean_lifetime > 0, "ChurnConfig", "mean_lifetime", self.mean_lifetime,
+                   "a finite number > 0 or None")
+        _check(isinstance(self.pose_noise, PoseNoise), "ChurnConfig", "pose_noise", self.pose_noise, "a PoseNoise")
+
+    def noise_of(self, spec: AgentSpec) -> PoseNoise:
+        return spec.pose_noise if spec.pose_noise is not None else self.pose_noise
+
+
+def _default_dataset() -> DatasetConfig:
+    return DatasetConfig(seed=0, num_sequences=8, num_frames=50, domains=("d0", "d1", "d2"))
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The environment: data, ranges, reward, observation options and churn.
+
+    ``dataset`` generates the frames (or pass a ``FrameSource`` to the env); an episode plays
+    ``episode_length`` frames (default: a whole sequence) of one sequence drawn from ``sequences``
+    (default: all). Ground truth and final detections are kept inside ``eval_range`` (metres,
+    half side of a square around the ego); agents join within ``comm_range`` (metres). ``reward_iou``
+    is the IoU of the per-step AP reward; ``late_score_threshold`` and ``nms_iou`` are OpenCOOD's
+    late-fusion defaults (0.20, class-agnostic rotated NMS at 0.15). ``max_agents`` sizes the pool of
+    fresh collaborator ids of one episode, ``max_boxes`` the padded box arrays of observations;
+    ``observe_features`` adds each message's feature map (adapted to the ego's grid).
+    ``cache_entries`` and ``cache_mb`` bound the perception cache (about 20 MB per frame of the
+    ``latent`` preset, mostly feature maps); ``zoo_dir`` overrides the model zoo folder.
+    """
+
+    dataset: DatasetConfig = field(default_factory=_default_dataset)
+    churn: ChurnConfig = field(default_factory=ChurnConfig)
+    ego_model: str = "pp-d0-s0"
+    episode_length: int | None = None
+    sequences: tuple[int, ...] | None = None
+    eval_range: float = 48.0
+    comm_range: float = 70.0
+    reward_iou: float = 0.5
+    min_gt_points: int = 1
+    score_threshold: float = 0.1
+    late_score_threshold: float = 0.2
+    nms_iou: float = 0.15
+    max_agents: int = 16
+    max_boxes: int = 100
+    observe_features: bool = False
+    cache_entries: int = 4096
+    cache_mb: float = 1024.0
+    zoo_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        c = "EnvConfig"
+        _check(isinstance(self.dataset, DatasetConfig), c, "dataset", self.dataset, "a DatasetConfig")
+        _check(isinstance(self.churn, ChurnConfig), c, "churn", self.churn, "a ChurnConfig")
+        if self.episode_length is not None:
+            _check(isinstance(self.episode_length, int) and 1 <= self.episode_length <= self.dataset.num_frames,
+                   c, "episode_length", self.episode_length, f"an int in [1, {self.dataset.num_frames}] or None")
+        if self.sequences is not None:
+            ok = (isinstance(self.sequences, tuple) and len(self.sequences) > 0
+                  and all(isinstance(s, int) and 0 <= s < self.dataset.num_sequences for s in self.sequences))
+            _check(ok, c, "sequences", self.sequences,
+                   f"a non-empty tuple of sequence indices in [0, {self.dataset.num_sequences}) or None")
+        for name in ("eval_range", "comm_range"):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, c, name, v, "a finite number > 0")
+        for name in ("reward_iou", "nms_iou"):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, float)) and 0 < v < 1, c, name, v, "in (0, 1)")
+        for name in ("score_threshold", "late_score_threshold"):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, float)) and 0 <= v < 1, c, name, v, "in [0, 1)")
+        for name, lo in (("min_gt_points", 1), ("max_agents", 1), ("max_boxes", 1), ("cache_entries", 0)):
+            v = getattr(self, name)
+            _check(isinstance(v, int) and not isinstance(v, bool) and v >= lo, c, name, v, f"an int >= {lo}")
+        _check(isinstance(self.cache_mb, (int, float)) and math.isfinite(self.cache_mb) and self.cache_mb >= 0,
+               c, "cache_mb", self.cache_mb, "a finite number >= 0")
+        domains = {s.domain for s in (*self.churn.initial, *self.churn.mix) if s.domain is not None}
+        missing = sorted(domains - set(self.dataset.domains))
+        _check(not missing, c, "dataset.domains", self.dataset.domains, f"a superset of the agents' domains {missing}")
+
+    @property
+    def frames_per_episode(self) -> int:
+        return self.episode_length if self.episode_length is not None else self.dataset.num_frames
+
+
+def _settings_churn(kinds: tuple[str, ...], noise: PoseNoise) -> ChurnConfig:
+    return ChurnConfig(initial=tuple(AgentSpec(m) for m in kinds), leave_out_of_range=False, pose_noise=noise)
+
+
+def _preset(name: str, noise: PoseNoise) -> ChurnConfig:
+    if name == "latent":
+        return _settings_churn(("pp-d0-s0", "pp-d1-s1", "pp-d0-s7"), noise)
+    if name == "arch":
+        return _settings_churn(("pp-d0-s0", "second-d0-s3", "voxelnet-d0-s4"), noise)
+    if name == "churn":
+        mix = tuple(AgentSpec(m) for m in ("pp-d0-s0", "pp-d1-s1", "pp-d2-s2", "pp-d0-s7", "second-d0-s3",
+                                           "voxelnet-d0-s4"))
+        return ChurnConfig(initial=(AgentSpec("pp-d0-s0"),), mix=mix, arrival_rate=0.3, mean_lifetime=8.0,
+                           leave_out_of_range=True, pose_noise=noise)
+    raise ValueError(f"unknown preset {name!r}; valid: {sorted(PRESETS)}")
+
+
+PRESETS: tuple[str, ...] = ("arch", "churn", "latent")
+"""Names accepted by :func:`make_config` and ``hydra_env.parallel_env(preset=...)``."""
+
+
+def make_config(preset: str = "latent", pose_noise: float | PoseNoise = 0.0, **overrides: Any) -> EnvConfig:
+    """The ``EnvConfig`` of a preset, with the paper's ``sigma`` (or a full PoseNoise) on every
+    collaborator and any EnvConfig field overridden by keyword (``dataset=...``, ``max_boxes=...``)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid: {sorted(PRESETS)}")
+    noise = pose_noise if isinstance(pose_noise, PoseNoise) else PoseNoise.sigma(float(pose_noise))
+    unknown = sorted(set(overrides) - set(EnvConfig.__dataclass_fields__))
+    if unknown:
+        raise ValueError(f"unknown EnvConfig field(s) {unknown}; valid: {sorted(EnvConfig.__dataclass_fields__)}")
+    churn = overrides.pop("churn", None) or _preset(preset, noise)
+    return replace(EnvConfig(churn=churn), **overrides)

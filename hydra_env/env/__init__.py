@@ -1,0 +1,1 @@
+"""The PettingZoo environment: churn, messages, spaces, fusion execution, reward, rendering."""

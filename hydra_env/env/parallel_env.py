@@ -1,0 +1,396 @@
+"""``HydraParallelEnv``: heterogeneous collaborative perception as a PettingZoo ``ParallelEnv``.
+
+Each episode plays frames of one dataset sequence from the ego vehicle's point of view. Agents
+join (bound to a CAV or RSU in communication range, with a kind drawn from the config: backbone,
+domain, seed, pose noise) and leave (lifetime over or out of range); ids are fresh per episode
+(``"ego"``, ``"cav_000"``, ...). Every frame each collaborator sends its feature map, its boxes and
+its noisy pose; observations hold its boxes, the ego's local decoding of its map (B_pred), its
+reported pose and claimed architecture.
+
+Actions apply to the frame last observed. A collaborator picks ``0 DROP, 1 LATE, 2 INTERMEDIATE``;
+the ego picks ``[alignment, smoothing]``. The env then runs stage 1 (ego + INTERMEDIATE maps,
+through ``adapt`` when shapes differ, warped with the reported poses, fused by the ego's fusion
+net), stage 2 (LATE boxes projected with their poses, rotated NMS) and scores the final boxes with
+the frame's AP at ``reward_iou``, the same reward for every live agent (0.0 for agents that joined
+this step). ``infos["ego"]`` has the per-class AP table of the step at 0.3/0.5/0.7, the routes and
+timings; ``infos[a]["truth"]`` the privileged kind of each collaborator; ``env.accumulator`` the
+episode's AP. Invalid actions raise ``ValueError`` (naming agent and value) before anything changes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from hydra_env.collab.late import late_fusion
+from hydra_env.config import EnvConfig
+from hydra_env.data.frame import FrameSource
+from hydra_env.data.synthetic import SyntheticDataset
+from hydra_env.env.churn import Churn
+from hydra_env.env.perception import Perception
+from hydra_env.env.reward import GroundTruth, StepScore, ground_truth, in_range, score_step
+from hydra_env.env.spaces import (action_space_collaborator, action_space_ego, architecture_index,
+                                  observation_space_collaborator, observation_space_ego, pack_detections)
+from hydra_env.env.types import Alignment, Collaborator, Route
+from hydra_env.geometry.transforms import se2_relative, wrap_angle
+from hydra_env.metrics import DetectionAccumulator
+from hydra_env.perception.types import Detections
+
+__all__ = ["EGO", "HydraParallelEnv", "StepResult"]
+
+EGO = "ego"
+_IMPLEMENTED_ALIGNMENT = (Alignment.NONE,)
+_IMPLEMENTED_SMOOTHING = (0,)
+
+
+@dataclass
+class StepResult:
+    """What the last ``step`` computed (rendering and analysis read it)."""
+
+    stage1: Detections
+    final: Detections
+    gt: GroundTruth
+    score: StepScore
+    routes: dict[str, Route]
+    reported: dict[str, np.ndarray]  # agent -> reported pose in the ego frame
+    true: dict[str, np.ndarray]  # agent -> true pose in the ego frame
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class HydraParallelEnv(ParallelEnv):
+    """The benchmark environment (see the module docstring). Build it with
+    :func:`hydra_env.parallel_env`, or directly from an :class:`EnvConfig` (and optionally a frame
+    source, e.g. a ``DiskDataset``, instead of the config's generated dataset)."""
+
+    metadata = {"render_modes": ["rgb_array", "human"], "name": "hydra_v0", "is_parallelizable": True,
+                "render_fps": 10}
+
+    def __init__(self, config: EnvConfig | None = None, source: FrameSource | None = None,
+                 render_mode: str | None = None, seed: int | None = None) -> None:
+        self.config = config or EnvConfig()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None; got {render_mode!r}")
+        self.render_mode = render_mode
+        self.source = source if source is not None else SyntheticDataset(self.config.dataset)
+        if source is not None and self.config.sequences is not None:
+            bad = [s for s in self.config.sequences if not 0 <= s < source.num_sequences]
+            if bad:
+                raise ValueError(f"EnvConfig.sequences {bad} out of range for a source of {source.num_sequences}")
+        self.perception = Perception(self.source, self.config.ego_model, self.config.cache_entries,
+                                     self.config.zoo_dir, self.config.score_threshold, self.config.cache_mb)
+        ego = self.perception.ego_info
+        self.ego_domain = ego.domain
+        for spec in (*self.config.churn.initial, *self.config.churn.mix):  # fail now on an unknown model
+            self.perception.model_info(spec.model)
+        pool = [f"cav_{i:03d}" for i in range(self.config.max_agents)]
+        self.possible_agents = [EGO, *pool]
+        self.agents: list[str] = []
+        self.churn = Churn(self.config.churn, self.config.comm_range, pool, ego, self.perception.model_info)
+        self.accumulator = DetectionAccumulator()
+        k = self.config.max_boxes
+        grid = ego.feature_grid
+        feature_shape = (ego.feature_channels, grid.ny, grid.nx) if self.config.observe_features else None
+        self._obs_spaces: dict[str, spaces.Space] = {EGO: observation_space_ego(k, self.config.max_agents)}
+        self._act_spaces: dict[str, spaces.Space] = {EGO: action_space_ego()}
+        for a in pool:
+            self._obs_spaces[a] = observation_space_collaborator(k, feature_shape)
+            self._act_spaces[a] = action_space_collaborator()
+        self._rng = np.random.default_rng(seed)  # reset(seed=...) reseeds
+        self._sequence = 0
+        self._start = 0
+        self._step = 0
+        self._reported: dict[str, np.ndarray] = {}
+        self._last_obs: dict[str, Any] = {}
+        self._last_truth: dict[str, dict[str, Any]] = {}
+        self.last: StepResult | None = None
+        self._viewer: Any = None
+
+    # -- spaces -----------------------------------------------------------------------------
+    def observation_space(self, agent: str) -> spaces.Space:
+        try:
+            return self._obs_spaces[agent]
+        except KeyError:
+            raise KeyError(f"unknown agent {agent!r}; possible agents are 'ego' and cav_000..") from None
+
+    def action_space(self, agent: str) -> spaces.Space:
+        try:
+            return self._act_spaces[agent]
+        except KeyError:
+            raise KeyError(f"unknown agent {agent!r}; possible agents are 'ego' and cav_000..") from None
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def frame_index(self) -> int:
+        """Index (in its sequence) of the frame last observed."""
+        return self._start + self._step
+
+    @property
+    def sequence(self) -> int:
+        return self._sequence
+
+    @property
+    def collaborators(self) -> Mapping[str, Collaborator]:
+        """The live collaborators (privileged: their true kinds)."""
+        return self.churn.live
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        cfg = self.config
+        sequences = cfg.sequences if cfg.sequences is not None else tuple(range(self.source.num_sequences))
+        options = options or {}
+        if "sequence" in options:
+            s = options["sequence"]
+            if not isinstance(s, (int, np.integer)) or not 0 <= int(s) < self.source.num_sequences:
+                raise ValueError(f"reset options['sequence'] must be in [0, {self.source.num_sequences}); got {s!r}")
+            self._sequence = int(s)
+        else:
+            self._sequence = int(sequences[int(self._rng.integers(len(sequences)))])
+        length = cfg.frames_per_episode
+        self._start = int(self._rng.integers(0, self.source.num_frames - length + 1))
+        self._step = 0
+        self.accumulator.reset()
+        self.churn.reset()
+        self.last = None
+        self._last_truth = {}
+        truth = self._truth()
+        self.churn.initial(truth, self._rng)
+        self.agents = [EGO, *self.churn.live]
+        self._draw_reported_poses()
+        obs = self._observe()
+        self._last_obs = obs
+        infos = {a: self._agent_info(a) for a in self.agents}
+        return obs, infos
+
+    # -- step -------------------------------------------------------------------------------
+    def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset()")
+        routes, alignment, smoothing = self._parse_actions(actions)  # raises before any change
+        t0 = time.perf_counter()
+        result = self._fuse_and_score(routes, alignment, smoothing)
+        result.timings_ms["step_total"] = (time.perf_counter() - t0) * 1e3
+        self.last = result
+        acting = list(self.agents)
+        rewards = dict.fromkeys(acting, result.score.reward)
+        terminations = dict.fromkeys(acting, False)
+        truncations = dict.fromkeys(acting, False)
+        ego_info = self._ego_step_info(result)
+        if self._step + 1 >= self.config.frames_per_episode:  # the sequence ends: truncation for all
+            truncations = dict.fromkeys(acting, True)
+            obs = {a: self._last_obs[a] for a in acting}
+            infos = {a: self._agent_info(a) for a in acting}
+            infos[EGO].update(ego_info)
+            self.agents = []
+            return obs, rewards, terminations, truncations, infos
+        self._step += 1
+        truth = self._truth()
+        gone = self.churn.departures(truth, self._step)
+        departed_obs = {a: self._last_obs[a] for a in gone}
+        departed_info = {a: {"truth": self._last_truth.get(a, {}), "left": True} for a in gone}
+        new = self.churn.arrivals(truth, self._step, self._rng)
+        for a in gone:
+            terminations[a] = True
+        for c in new:
+            rewards[c.agent_id] = 0.0
+            terminations[c.agent_id] = False
+            truncations[c.agent_id] = False
+        self.agents = [EGO, *self.churn.live]
+        self._draw_reported_poses()
+        obs = self._observe()
+        self._last_obs = obs
+        infos = {a: self._agent_info(a) for a in self.agents}
+        infos[EGO].update(ego_info)
+        obs.update(departed_obs)
+        infos.update(departed_info)
+        return obs, rewards, terminations, truncations, infos
+
+    def _parse_actions(self, actions: Mapping[str, Any]) -> tuple[dict[str, Route], Alignment, bool]:
+        """Validate the whole action dict; nothing changes before this returns."""
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions must be a dict {{agent: action}}; got {type(actions).__name__}")
+        live = set(self.agents)
+        unknown = sorted(str(a) for a in actions if a not in live)
+        if unknown:
+            dead = [a for a in unknown if a in self.possible_agents]
+            raise ValueError(f"actions for agents that are not live: {unknown}"
+                             + (f" ({dead} already left or never joined)" if dead else "")
+                             + f"; live agents: {self.agents}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"missing actions for live agents {missing}")
+        routes = {a: Route(_discrete(a, actions[a], 3, "route (0 DROP, 1 LATE, 2 INTERMEDIATE)"))
+                  for a in self.agents if a != EGO}
+        alignment, smoothing = _ego_action(actions[EGO])
+        if alignment not in _IMPLEMENTED_ALIGNMENT:
+            raise NotImplementedError(f"agent 'ego': alignment {alignment.name} ({int(alignment)}) is not available "
+                                      "yet; only 0 NONE runs (pose alignment lands with hydra_env.collab's aligners)")
+        if smoothing not in _IMPLEMENTED_SMOOTHING:
+            raise NotImplementedError("agent 'ego': pose smoothing (1) is not available yet; pass 0 (off)")
+        return routes, alignment, bool(smoothing)
+
+    def _fuse_and_score(self, routes: dict[str, Route], alignment: Alignment, smoothing: bool) -> StepResult:
+        p, cfg = self.perception, self.config
+        s, t = self._sequence, self.frame_index
+        truth = self._truth()
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        inter = [a for a, r in routes.items() if r == Route.INTERMEDIATE]
+        late = [a for a, r in routes.items() if r == Route.LATE]
+        rel = {a: self._relative_reported(a) for a in routes}
+        if inter:
+            ego_f = p.message(s, t, 0, p.ego_info.name, self.ego_domain).features
+            maps = [p.adapted(s, t, self._entity(a), self.churn.live[a].model, self.churn.live[a].domain) for a in inter]
+            stage1 = p.collaborative.fuse(ego_f, maps, np.array([rel[a] for a in inter]), cfg.score_threshold)
+        else:
+            stage1 = p.ego_alone(s, t, self.ego_domain)
+        timings["stage1"] = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        late_msgs = [(self._message(a).detections, rel[a]) for a in late]
+        final = late_fusion(stage1, late_msgs, cfg.late_score_threshold, cfg.nms_iou)
+        final = final.select(in_range(final.boxes, cfg.eval_range))
+        timings["stage2"] = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        gt = self._ground_truth()
+        score = score_step(final, gt, cfg.reward_iou, self.accumulator)
+        timings["score"] = (time.perf_counter() - t0) * 1e3
+        true = {a: self._relative_true(a, truth) for a in routes}
+        return StepResult(stage1, final, gt, score, routes, rel, true, timings)
+
+    # -- observation ------------------------------------------------------------------------
+    def _truth(self):  # noqa: ANN202
+        return self.perception.truth(self._sequence, self.frame_index)
+
+    def _entity(self, agent: str) -> int:
+        return self._truth().agent_index(self.churn.live[agent].entity)
+
+    def _message(self, agent: str):  # noqa: ANN202
+        c = self.churn.live[agent]
+        return self.perception.message(self._sequence, self.frame_index, self._entity(agent), c.model, c.domain)
+
+    def _draw_reported_poses(self) -> None:
+        truth = self._truth()
+        self._reported = {}
+        for a, c in self.churn.live.items():
+            pose = truth.agent_poses[truth.agent_index(c.entity)] + c.noise_state.sample()
+            pose[2] = wrap_angle(pose[2])
+            self._reported[a] = pose
+
+    def _relative_reported(self, agent: str) -> np.ndarray:
+        return se2_relative(self._truth().agent_poses[0], self._reported[agent])
+
+    def _relative_true(self, agent: str, truth) -> np.ndarray:  # noqa: ANN001
+        return se2_relative(truth.agent_poses[0], truth.agent_poses[truth.agent_index(self.churn.live[agent].entity)])
+
+    def _ground_truth(self) -> GroundTruth:
+        p, s, t = self.perception, self._sequence, self.frame_index
+        truth = self._truth()
+        counts = [p.hit_counts(s, t, 0, self.ego_domain)]
+        counts += [p.hit_counts(s, t, self._entity(a), c.domain) for a, c in self.churn.live.items()]
+        return ground_truth(truth, counts, self.config.eval_range, self.config.min_gt_points)
+
+    def _observe(self) -> dict[str, Any]:
+        p, cfg = self.perception, self.config
+        s, t, k = self._sequence, self.frame_index, cfg.max_boxes
+        ego_msg = p.message(s, t, 0, p.ego_info.name, self.ego_domain)
+        obs: dict[str, Any] = {EGO: {
+            **pack_detections("detections", ego_msg.detections, k),
+            "num_collaborators": len(self.churn.live),
+            "action_mask": (_mask(3, [int(a) for a in _IMPLEMENTED_ALIGNMENT]), _mask(2, list(_IMPLEMENTED_SMOOTHING))),
+        }}
+        for a, c in self.churn.live.items():
+            e = self._entity(a)
+            msg = p.message(s, t, e, c.model, c.domain)
+            o = {
+                **pack_detections("detections", msg.detections, k),
+                **pack_detections("local_detections", p.local_decoding(s, t, e, c.model, c.domain), k),
+                "pose": self._relative_reported(a).astype(np.float32),
+                "architecture": architecture_index(msg.info),
+                "action_mask": np.ones(3, dtype=np.int8),
+            }
+            if cfg.observe_features:
+                o["features"] = p.adapted(s, t, e, c.model, c.domain).numpy().astype(np.float32, copy=False)
+            obs[a] = o
+        return obs
+
+    def _agent_info(self, agent: str) -> dict[str, Any]:
+        s, t = self._sequence, self.frame_index
+        if agent == EGO:
+            return {"frame": (s, t), "step": self._step, "collaborators": len(self.churn.live)}
+        c = self.churn.live[agent]
+        truth = self._truth()
+        e = truth.agent_index(c.entity)
+        info = {"kind": c.kind, "model": c.model, "domain": c.domain, "entity": c.entity,
+                "entity_type": str(truth.agent_types[e]), "true_pose": self._relative_true(agent, truth),
+                "true_world_pose": truth.agent_poses[e].copy(), "joined_step": c.joined_step}
+        self._last_truth[agent] = info
+        return {"truth": info}
+
+    def _ego_step_info(self, r: StepResult) -> dict[str, Any]:
+        return {"ap": r.score.ap, "reward_defined": r.score.defined, "num_gt": len(r.gt.boxes),
+                "routes": {a: route.name for a, route in r.routes.items()}, "alignment": "NONE",
+                "smoothing": False, "timings_ms": dict(r.timings_ms), "num_final": len(r.final),
+                "failed_joins": self.churn.failed_joins}
+
+    # -- rendering --------------------------------------------------------------------------
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            return None
+        from hydra_env.env.render import render_step
+
+        image = render_step(self)
+        if self.render_mode == "human":
+            from hydra_env.env.render import show
+
+            self._viewer = show(image, self._viewer)
+            return None
+        return image
+
+    def close(self) -> None:
+        if self._viewer is not None:
+            from hydra_env.env.render import close
+
+            close(self._viewer)
+            self._viewer = None
+
+
+def _mask(n: int, allowed: list[int]) -> np.ndarray:
+    m = np.zeros(n, dtype=np.int8)
+    m[allowed] = 1
+    return m
+
+
+def _discrete(agent: str, value: Any, n: int, what: str) -> int:
+    """An integer action in ``[0, n)`` from an int, numpy integer or 0-d/size-1 integer array."""
+    v = value
+    if isinstance(v, np.ndarray) and v.size == 1 and np.issubdtype(v.dtype, np.integer):
+        v = v.reshape(()).item()
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise ValueError(f"agent {agent!r}: action must be an integer {what}; got {value!r} "
+                         f"({type(value).__name__})")
+    if not 0 <= int(v) < n:
+        raise ValueError(f"agent {agent!r}: action {int(v)} out of range [0, {n}) for {what}")
+    return int(v)
+
+
+def _ego_action(value: Any) -> tuple[Alignment, int]:
+    try:
+        arr = np.asarray(value)
+    except Exception:  # noqa: BLE001
+        arr = None
+    if arr is None or arr.shape != (2,) or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"agent 'ego': action must be 2 integers [alignment (0 NONE, 1 COALIGN, 2 AG_PGO), "
+                         f"smoothing (0/1)]; got {value!r}")
+    a, sm = int(arr[0]), int(arr[1])
+    if not 0 <= a < 3:
+        raise ValueError(f"agent 'ego': alignment {a} out of range [0, 3) (0 NONE, 1 COALIGN, 2 AG_PGO)")
+    if sm not in (0, 1):
+        raise ValueError(f"agent 'ego': smoothing {sm} must be 0 (off) or 1 (on)")
+    return Alignment(a), sm
+

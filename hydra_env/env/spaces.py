@@ -1,0 +1,79 @@
+"""Observation and action spaces, and packing of detections into fixed-shape padded arrays.
+
+Collaborator observation (``Dict``): its transmitted boxes (its own frame) and the ego's local
+decoding of its map, each ``(K, 8)`` = box (7) + score with labels ``(K,)`` and a mask ``(K,)``
+(highest scores first, zero padded); its reported pose relative to the ego ``(x, y, yaw)``; the
+architecture it claims (index into ``ARCHITECTURES``); ``action_mask`` over its ``Discrete(3)``
+routes; optionally its feature map adapted to the ego's grid. Ego observation: its own boxes,
+labels and mask, the number of live collaborators and ``action_mask``, a tuple of masks over its
+``MultiDiscrete([3, 2])`` action (alignment, smoothing) as Gymnasium's ``sample(mask=...)`` takes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+
+from hydra_env.perception.types import ARCHITECTURES, Detections, ModelInfo
+
+__all__ = ["action_space_collaborator", "action_space_ego", "observation_space_collaborator",
+           "observation_space_ego", "pack_detections"]
+
+_BOX = np.float32
+
+
+def _det_spaces(prefix: str, k: int) -> dict[str, spaces.Space]:
+    return {
+        prefix: spaces.Box(-np.inf, np.inf, (k, 8), _BOX),
+        f"{prefix}_labels": spaces.MultiDiscrete(np.full(k, 3, dtype=np.int64)),
+        f"{prefix}_mask": spaces.MultiBinary(k),
+    }
+
+
+def pack_detections(prefix: str, detections: Detections, k: int) -> dict[str, np.ndarray]:
+    """The ``k`` highest-scoring detections as ``prefix`` ``(k, 8)``, ``prefix_labels``, ``prefix_mask``."""
+    order = np.argsort(-detections.scores, kind="stable")[:k]
+    n = len(order)
+    boxes = np.zeros((k, 8), dtype=_BOX)
+    boxes[:n, :7] = detections.boxes[order]
+    boxes[:n, 7] = detections.scores[order]
+    labels = np.zeros(k, dtype=np.int64)
+    labels[:n] = detections.labels[order]
+    mask = np.zeros(k, dtype=np.int8)
+    mask[:n] = 1
+    return {prefix: boxes, f"{prefix}_labels": labels, f"{prefix}_mask": mask}
+
+
+def observation_space_collaborator(k: int, feature_shape: tuple[int, int, int] | None = None) -> spaces.Dict:
+    entries: dict[str, spaces.Space] = {
+        **_det_spaces("detections", k),
+        **_det_spaces("local_detections", k),
+        "pose": spaces.Box(-np.inf, np.inf, (3,), _BOX),
+        "architecture": spaces.Discrete(len(ARCHITECTURES)),
+        "action_mask": spaces.MultiBinary(3),
+    }
+    if feature_shape is not None:
+        entries["features"] = spaces.Box(-np.inf, np.inf, feature_shape, np.float32)
+    return spaces.Dict(entries)
+
+
+def observation_space_ego(k: int, max_agents: int) -> spaces.Dict:
+    return spaces.Dict({
+        **_det_spaces("detections", k),
+        "num_collaborators": spaces.Discrete(max_agents + 1),
+        "action_mask": spaces.Tuple((spaces.MultiBinary(3), spaces.MultiBinary(2))),
+    })
+
+
+def action_space_collaborator() -> spaces.Discrete:
+    """``0 DROP, 1 LATE, 2 INTERMEDIATE``."""
+    return spaces.Discrete(3)
+
+
+def action_space_ego() -> spaces.MultiDiscrete:
+    """``[alignment (0 NONE, 1 COALIGN, 2 AG_PGO), smoothing (0 off, 1 on)]``."""
+    return spaces.MultiDiscrete(np.array([3, 2], dtype=np.int64))
+
+
+def architecture_index(info: ModelInfo) -> int:
+    return ARCHITECTURES.index(info.arch)

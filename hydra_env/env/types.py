@@ -1,0 +1,57 @@
+"""Plain data of the environment: routes, alignment choices, agents and their messages."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+import torch
+
+from hydra_env.perception.types import Detections, ModelInfo
+
+__all__ = ["Alignment", "Collaborator", "Message", "Route"]
+
+
+class Route(IntEnum):
+    """What the ego does with a collaborator's message this frame (its action)."""
+
+    DROP = 0
+    LATE = 1
+    INTERMEDIATE = 2
+
+
+class Alignment(IntEnum):
+    """The ego's pose alignment before fusing (first entry of its action)."""
+
+    NONE = 0
+    COALIGN = 1
+    AG_PGO = 2
+
+
+@dataclass(frozen=True, eq=False)
+class Message:
+    """What an agent sends each frame: its feature map, its own boxes (its base frame), its model."""
+
+    features: torch.Tensor  # (C, H, W) in the sender's grid
+    detections: Detections
+    info: ModelInfo
+
+
+@dataclass(eq=False)
+class Collaborator:
+    """A live collaborator: its id, the world entity it is bound to, its kind and its stay."""
+
+    agent_id: str
+    entity: int  # world entity id (a CAV's object id or an RSU id)
+    model: str  # zoo name of its detector
+    domain: str  # sensor domain of its scans
+    kind: str  # E_P, H_P, X_P, X_S or X_V (privileged)
+    arch: str  # architecture it announces (metadata)
+    joined_step: int
+    leaves_step: int | None  # the step at whose end its lifetime is over (None: stays)
+    noise_state: "object"  # a PoseNoiseProcess
+
+
+def as_pose(value: np.ndarray) -> np.ndarray:
+    return np.asarray(value, dtype=np.float64).reshape(3)

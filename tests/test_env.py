@@ -1,0 +1,241 @@
+"""The PettingZoo environment: API contract, spaces, determinism, validation, churn, rendering."""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test
+
+import hydra_env
+from hydra_env.config import PRESETS
+from hydra_env.data import DatasetConfig
+
+SMALL = DatasetConfig(seed=3, num_sequences=2, num_frames=8, domains=("d0", "d1", "d2"))
+
+
+def make(preset: str = "latent", **kwargs):  # noqa: ANN201
+    kwargs.setdefault("dataset", SMALL)
+    return hydra_env.parallel_env(preset, **kwargs)
+
+
+def random_actions(env, obs, rng: np.random.Generator, ego=(0, 0)) -> dict:  # noqa: ANN001
+    return {a: np.array(ego) if a == "ego" else int(rng.choice(np.flatnonzero(obs[a]["action_mask"])))
+            for a in env.agents}
+
+
+def digest(*items) -> str:  # noqa: ANN002
+    h = hashlib.sha256()
+
+    def feed(x) -> None:  # noqa: ANN001
+        if isinstance(x, dict):
+            for k in sorted(x):
+                h.update(str(k).encode())
+                feed(x[k])
+        elif isinstance(x, (tuple, list)):
+            for v in x:
+                feed(v)
+        elif isinstance(x, np.ndarray):
+            h.update(x.tobytes())
+        else:
+            h.update(repr(x).encode())
+
+    for item in items:
+        feed(item)
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_parallel_api_test_passes(preset: str) -> None:
+    env = make(preset, pose_noise=0.2, max_agents=40)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="No agents present but not all possible_agents")  # pool > used
+        parallel_api_test(env, num_cycles=200)
+
+
+@pytest.mark.parametrize(("preset", "kinds", "archs"), [
+    ("latent", ["H_P", "X_P", "X_P"], [0, 0, 0]),
+    ("arch", ["H_P", "X_S", "X_V"], [0, 1, 2]),
+])
+def test_paper_presets_give_three_collaborators_of_the_paper_kinds(preset, kinds, archs) -> None:
+    env = make(preset)
+    obs, infos = env.reset(seed=0)
+    assert env.agents == ["ego", "cav_000", "cav_001", "cav_002"]
+    assert [infos[a]["truth"]["kind"] for a in env.agents[1:]] == kinds
+    assert [int(obs[a]["architecture"]) for a in env.agents[1:]] == archs
+    assert obs["ego"]["num_collaborators"] == 3
+    for a in env.agents:
+        assert "kind" not in obs[a] and "truth" not in obs[a]  # privileged, infos only
+    # the presets' collaborators stay the whole episode
+    rng = np.random.default_rng(0)
+    for _ in range(SMALL.num_frames - 1):
+        obs, rew, term, trunc, infos = env.step(random_actions(env, obs, rng))
+        assert not any(term.values()) and env.agents == ["ego", "cav_000", "cav_001", "cav_002"]
+    obs, rew, term, trunc, infos = env.step(random_actions(env, obs, rng))
+    assert all(trunc.values()) and env.agents == []
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({})
+
+
+def test_observations_lie_in_their_spaces_and_spaces_are_cached() -> None:
+    env = make("churn", pose_noise=0.3, observe_features=True, max_boxes=16)
+    obs, _ = env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        for a in env.agents:
+            assert env.observation_space(a) is env.observation_space(a)
+            assert env.action_space(a) is env.action_space(a)
+            assert env.observation_space(a).contains(obs[a]), a
+        if a != "ego":
+            assert obs[a]["features"].shape == (64, 120, 120)
+        obs, *_ = env.step(random_actions(env, obs, rng))
+        if not env.agents:
+            break
+    with pytest.raises(KeyError, match="unknown agent 'bob'"):
+        env.observation_space("bob")
+
+
+def test_reward_and_infos_carry_the_step_ap_table() -> None:
+    env = make("latent")
+    obs, _ = env.reset(seed=2)
+    acts = {a: np.array([0, 0]) if a == "ego" else 1 for a in env.agents}
+    obs, rew, term, trunc, infos = env.step(acts)
+    info = infos["ego"]
+    assert set(info["ap"]) == {"0.3", "0.5", "0.7"}
+    assert set(info["ap"]["0.5"]) == {"vehicle", "pedestrian", "truck", "total"}
+    assert rew["ego"] == pytest.approx(info["ap"]["0.5"]["total"]) and len(set(rew.values())) == 1
+    assert info["routes"] == {"cav_000": "LATE", "cav_001": "LATE", "cav_002": "LATE"}
+    assert {"stage1", "stage2", "score", "step_total"} <= set(info["timings_ms"])
+    assert env.accumulator.num_frames == 1
+    assert env.accumulator.ap(0.5) == pytest.approx(rew["ego"])
+
+
+def test_zero_pose_noise_reports_true_poses_and_noise_moves_them() -> None:
+    env = make("latent", pose_noise=0.0)
+    obs, infos = env.reset(seed=3)
+    for a in env.agents[1:]:
+        np.testing.assert_allclose(obs[a]["pose"], infos[a]["truth"]["true_pose"], atol=1e-4)
+    env = make("latent", pose_noise=2.0)
+    obs, infos = env.reset(seed=3)
+    offsets = [np.hypot(*(obs[a]["pose"][:2] - infos[a]["truth"]["true_pose"][:2])) for a in env.agents[1:]]
+    assert max(offsets) > 0.2
+
+
+def rollout(seed: int, preset: str = "churn", steps: int = 20) -> list[str]:
+    env = make(preset, pose_noise=0.3)
+    obs, infos = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    trace = [digest(env.agents, obs, infos)]
+    for _ in range(steps):
+        if not env.agents:
+            obs, infos = env.reset()
+            trace.append(digest("reset", env.agents, obs, infos))
+        out = env.step(random_actions(env, obs, rng))
+        obs, infos = out[0], out[4]
+        for i in out[4].values():
+            i.pop("timings_ms", None)
+        trace.append(digest(env.agents, *out))
+    return trace
+
+
+def test_same_seed_same_trajectory_other_seed_other_trajectory() -> None:
+    a, b = rollout(7), rollout(7)
+    assert a == b
+    assert rollout(8) != a
+
+
+def test_a_rejected_step_leaves_the_env_exactly_as_it_was() -> None:
+    env, ref = make("latent", pose_noise=0.2), make("latent", pose_noise=0.2)
+    obs, _ = env.reset(seed=4)
+    ref.reset(seed=4)
+    good = {"ego": np.array([0, 0]), "cav_000": 2, "cav_001": 1, "cav_002": 0}
+    bad = [
+        ({k: v for k, v in good.items() if k != "cav_001"}, ValueError, r"missing actions for live agents \['cav_001'\]"),
+        ({**good, "cav_007": 1}, ValueError, r"not live: \['cav_007'\]"),
+        ({**good, "zed": 1}, ValueError, r"not live: \['zed'\]"),
+        ({**good, "cav_000": 3}, ValueError, r"agent 'cav_000': action 3 out of range"),
+        ({**good, "cav_002": -1}, ValueError, r"agent 'cav_002': action -1 out of range"),
+        ({**good, "cav_000": 1.0}, ValueError, r"agent 'cav_000': action must be an integer .* got 1.0"),
+        ({**good, "cav_000": True}, ValueError, r"agent 'cav_000': action must be an integer .* got True"),
+        ({**good, "ego": [0]}, ValueError, r"agent 'ego': action must be 2 integers"),
+        ({**good, "ego": [0.0, 0.0]}, ValueError, r"agent 'ego': action must be 2 integers"),
+        ({**good, "ego": [3, 0]}, ValueError, r"agent 'ego': alignment 3 out of range"),
+        ({**good, "ego": [0, 2]}, ValueError, r"agent 'ego': smoothing 2"),
+        ({**good, "ego": np.array([1, 0])}, NotImplementedError, r"agent 'ego': alignment COALIGN"),
+        ({**good, "ego": np.array([2, 0])}, NotImplementedError, r"agent 'ego': alignment AG_PGO"),
+        ({**good, "ego": np.array([0, 1])}, NotImplementedError, r"agent 'ego': pose smoothing"),
+        ([("ego", 0)], ValueError, r"actions must be a dict"),
+    ]
+    for actions, error, match in bad:
+        with pytest.raises(error, match=match):
+            env.step(actions)
+    assert env.accumulator.num_frames == 0 and env.frame_index == ref.frame_index
+    assert env._rng.bit_generator.state == ref._rng.bit_generator.state  # no draw was made
+    out, out_ref = env.step(good), ref.step(good)
+    for i in (*out[4].values(), *out_ref[4].values()):
+        i.pop("timings_ms", None)
+    assert digest(*out) == digest(*out_ref)
+
+
+def test_actions_accept_numpy_scalars_and_arrays() -> None:
+    env = make("latent")
+    env.reset(seed=5)
+    acts = {"ego": (0, 0), "cav_000": np.int64(2), "cav_001": np.array(1), "cav_002": np.array([0])}
+    env.step(acts)
+    assert env.last.routes == {"cav_000": 2, "cav_001": 1, "cav_002": 0}
+
+
+def test_routing_changes_what_is_fused() -> None:
+    env = make("latent")
+    obs, _ = env.reset(seed=6)
+    drop = {a: np.array([0, 0]) if a == "ego" else 0 for a in env.agents}
+    env.step(drop)
+    alone = env.last
+    env.reset(seed=6)
+    late = {a: np.array([0, 0]) if a == "ego" else 1 for a in env.agents}
+    env.step(late)
+    assert len(env.last.final) >= len(alone.final)  # late boxes only add (NMS keeps the best of overlaps)
+    assert len(env.last.stage1) == len(alone.stage1)  # stage 1 is the ego alone in both
+
+
+def test_render_rgb_array() -> None:
+    env = make("latent", render_mode="rgb_array")
+    obs, _ = env.reset(seed=0)
+    first = env.render()
+    env.step({a: np.array([0, 0]) if a == "ego" else 2 for a in env.agents})
+    image = env.render()
+    assert image.shape == (640, 640, 3) and image.dtype == np.uint8
+    assert first.shape == image.shape and not np.array_equal(first, image)
+    green = (image[..., 1] > 120) & (image[..., 0] < 90) & (image[..., 2] < 90)
+    assert green.sum() > 50  # ground-truth boxes drawn
+    assert make("latent").render() is None
+    with pytest.raises(ValueError, match="render_mode"):
+        make("latent", render_mode="ascii")
+
+
+def test_churn_stress_every_id_once_per_episode() -> None:
+    env = make("churn", pose_noise=0.2, cache_entries=20000, max_agents=64,
+               dataset=DatasetConfig(seed=5, num_sequences=2, num_frames=20, domains=("d0", "d1", "d2")))
+    obs, infos = env.reset(seed=11)
+    rng = np.random.default_rng(11)
+    joins = leaves = episodes = 0
+    seen, finished = set(env.agents), set()
+    for _ in range(1000):
+        if not env.agents:
+            obs, infos = env.reset()
+            episodes += 1
+            seen, finished = set(env.agents), set()
+        before = set(env.agents)
+        obs, rew, term, trunc, infos = env.step(random_actions(env, obs, rng))
+        left = {a for a, t in term.items() if t}
+        assert left <= before and not left & set(env.agents)
+        arrived = set(env.agents) - before
+        assert not arrived & seen, "an id came back within an episode"
+        assert all(rew[a] == 0.0 for a in arrived)
+        seen |= arrived
+        finished |= left
+        joins += len(arrived)
+        leaves += len(left)
+    assert episodes >= 40 and joins > 100 and leaves > 100
