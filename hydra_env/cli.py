@@ -126,6 +126,8 @@ def _cmd_train_zoo(args: argparse.Namespace) -> int:
     unknown = [n for n in names if n not in ZOO_SPECS]
     if unknown:
         raise ValueError(f"unknown zoo model(s) {unknown}; valid: {list(ZOO_SPECS)}")
+    if args.jobs > 1 and len(names) > 1:
+        return _train_zoo_parallel(args, names)
     for name in names:
         spec = ZOO_SPECS[name]
         command = (f"hydra-env train --arch {spec.arch} --domain {spec.domain} --seed {spec.seed} --steps {args.steps} "
@@ -134,6 +136,61 @@ def _cmd_train_zoo(args: argparse.Namespace) -> int:
         if spec.collaborative:
             joint = argparse.Namespace(**{**vars(args), "arch": spec.arch, "domain": spec.domain, "seed": spec.seed})
             _cmd_train_collaborative(joint, name)
+    return 0
+
+
+_TRAIN_COST = {"pointpillars": 1.0, "second": 1.3, "voxelnet": 1.1}
+"""Relative training time per model (measured, 2000 steps), to balance parallel lanes."""
+
+
+def _zoo_lanes(names: Sequence[str], jobs: int) -> list[list[str]]:
+    """Split zoo models into ``jobs`` lanes of about equal training time (longest first, greedy)."""
+    from hydra_env.perception.zoo import ZOO_SPECS
+
+    def cost(n: str) -> float:
+        spec = ZOO_SPECS[n]
+        return _TRAIN_COST[spec.arch] * (2.2 if spec.collaborative else 1.0)
+
+    lanes: list[list[str]] = [[] for _ in range(min(jobs, len(names)))]
+    load = [0.0] * len(lanes)
+    for n in sorted(names, key=cost, reverse=True):
+        i = load.index(min(load))
+        lanes[i].append(n)
+        load[i] += cost(n)
+    return lanes
+
+
+def _train_zoo_parallel(args: argparse.Namespace, names: Sequence[str]) -> int:
+    """Run ``train-zoo`` lanes as parallel processes, one CPU thread each (better throughput on few
+    cores than one process using them all); each lane's output goes to ``<out-dir>/lane<i>.log``."""
+    import os
+    import subprocess
+    import time
+
+    lanes = _zoo_lanes(names, args.jobs)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    threads = max(1, (os.cpu_count() or 1) // len(lanes))
+    passthrough = ["--steps", str(args.steps), "--batch-size", str(args.batch_size), "--train-sequences",
+                   str(args.train_sequences), "--out-dir", str(args.out_dir), "--collab-steps", str(args.collab_steps),
+                   "--quiet", *(["--no-resume"] if args.no_resume else []),
+                   *(["--zoo-dir", str(args.zoo_dir)] if args.zoo_dir is not None else [])]
+    procs = []
+    t0 = time.time()
+    for i, lane in enumerate(lanes):
+        log = (out / f"lane{i}.log").open("w")
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+        cmd = [sys.executable, "-m", "hydra_env.cli", "train-zoo", "--only", *lane, *passthrough]
+        procs.append((lane, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
+        print(f"lane {i}: {' '.join(lane)} ({threads} thread(s)) -> {out / f'lane{i}.log'}")
+    failed = []
+    for lane, proc, log in procs:
+        if proc.wait() != 0:
+            failed.append(lane)
+        log.close()
+    print(f"train-zoo: {len(names)} models in {(time.time() - t0) / 60:.1f} min with {len(lanes)} lanes")
+    if failed:
+        raise RuntimeError(f"train-zoo lanes failed: {failed}; see the lane logs in {out}")
     return 0
 
 
@@ -240,6 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Reproduce the shipped model zoo: trains each model of ZOO_SPECS and saves it to the zoo.",
     )
     train_zoo.add_argument("--only", nargs="+", default=None, help="train only these zoo names")
+    train_zoo.add_argument("--jobs", type=_positive_int, default=1,
+                           help="parallel training processes, the CPU threads split between them (default 1; "
+                                "2 reproduces the shipped zoo fastest on 2 cores)")
     _add_training_options(train_zoo)
     _add_collab_steps(train_zoo)
     train_zoo.set_defaults(func=_cmd_train_zoo, save_to_zoo=True)

@@ -239,3 +239,28 @@ def test_churn_stress_every_id_once_per_episode() -> None:
         joins += len(arrived)
         leaves += len(left)
     assert episodes >= 40 and joins > 100 and leaves > 100
+
+
+def episode_ap(route_of_kind: dict[str, int], iou: float = 0.5, frames: int = 10) -> float:
+    """Total AP over the same frames (two sequences of the latent preset) under a truth-based routing."""
+    from hydra_env.metrics import DetectionAccumulator
+
+    env = make("latent", dataset=DatasetConfig(seed=21, num_sequences=2, num_frames=frames, domains=("d0", "d1", "d2")))
+    acc = DetectionAccumulator()
+    for sequence in range(2):
+        obs, infos = env.reset(seed=sequence, options={"sequence": sequence})
+        kinds = {a: infos[a]["truth"]["kind"] for a in env.agents[1:]}
+        assert sorted(kinds.values()) == ["H_P", "X_P", "X_P"]
+        while env.agents:
+            env.step({a: np.array([0, 0]) if a == "ego" else route_of_kind[kinds[a]] for a in env.agents})
+            acc.add_frame(env.last.final.boxes, env.last.final.scores, env.last.final.labels, env.last.gt.boxes,
+                          env.last.gt.labels)
+    return acc.ap(iou)
+
+
+def test_fusing_latent_heterogeneous_features_contaminates() -> None:
+    """The paper's contamination effect exists in our world: fusing X_P features (what a metadata-blind
+    system does, since their architecture matches) scores below fusing only H_P and late-fusing X_P."""
+    blind = episode_ap({"H_P": 2, "X_P": 2})
+    oracle = episode_ap({"H_P": 2, "X_P": 1})
+    assert blind < oracle - 0.02, (blind, oracle)

@@ -265,3 +265,13 @@ def test_decoded_boxes_match_gt_after_fitting_one_scene(frame):
     veh = s.boxes[s.labels == 0]
     iou = bev_iou(veh, dets.boxes[dets.labels == 0])
     assert (iou.max(axis=1) >= 0.5).mean() > 0.6
+
+
+def test_train_zoo_lanes_balance_training_time_and_cover_every_model():
+    from hydra_env.cli import _zoo_lanes
+    from hydra_env.perception.zoo import ZOO_SPECS
+
+    lanes = _zoo_lanes(list(ZOO_SPECS), 2)
+    assert sorted(n for lane in lanes for n in lane) == sorted(ZOO_SPECS)
+    assert "pp-d0-s0" in lanes[0] and "second-d0-s3" in lanes[1]  # the two longest start first, apart
+    assert _zoo_lanes(["pp-d1-s1"], 4) == [["pp-d1-s1"]]
