@@ -194,6 +194,27 @@ def _train_zoo_parallel(args: argparse.Namespace, names: Sequence[str]) -> int:
     return 0
 
 
+def _cmd_eval_zoo(args: argparse.Namespace) -> int:
+    from hydra_env.perception import zoo
+    from hydra_env.perception.evaluate import fusion_gain, local_decoding_ap
+
+    ego = zoo.load_collaborative(args.ego, args.zoo_dir)
+    senders = args.senders or [n for n in zoo.available(args.zoo_dir)]
+    print(f"local decoding by {args.ego}'s collaborative path, vehicle AP@0.5 on held-out views of each sender:")
+    print(f"{'sender':<16}{'views':>6}{'own boxes':>11}{'local decoding':>16}")
+    for r in local_decoding_ap(ego, senders, max_views=args.views, root=args.zoo_dir):
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+        print(f"{r.sender:<16}{r.views:>6}{fmt(r.own_ap):>11}{fmt(r.local_ap):>16}")
+    alone, fused, n = fusion_gain(ego, k=args.collaborators)
+    print(f"\nfusion, ego + {args.collaborators} H_P collaborators, clean poses, {n} held-out groups where "
+          "collaborators see objects the ego cannot:")
+    print(alone.format("ego alone"))
+    print(fused.format("fused"))
+    gain = (fused.get(0.5) or 0.0) - (alone.get(0.5) or 0.0)
+    print(f"total AP@0.5 gain: {gain:+.3f}")
+    return 0
+
+
 def _cmd_zoo(args: argparse.Namespace) -> int:
     from hydra_env.perception.zoo import ZOO_SPECS, available, card
 
@@ -303,6 +324,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_training_options(train_zoo)
     _add_collab_steps(train_zoo)
     train_zoo.set_defaults(func=_cmd_train_zoo, save_to_zoo=True)
+
+    ev = sub.add_parser("eval-zoo", help="measure local decoding and fusion gain of the zoo (held-out split)",
+                        description="The perception acceptance figures: local decoding AP per sender, fusion gain.")
+    ev.add_argument("--ego", default="pp-d0-s0", help="the ego's collaborative model (default pp-d0-s0)")
+    ev.add_argument("--senders", nargs="+", default=None, help="sender models (default: the whole zoo)")
+    ev.add_argument("--views", type=_positive_int, default=40, help="held-out views per sender (default 40)")
+    ev.add_argument("--collaborators", type=_positive_int, default=2, help="H_P collaborators fused (default 2)")
+    ev.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder (default: the package's)")
+    ev.set_defaults(func=_cmd_eval_zoo)
 
     zoo_cmd = sub.add_parser("zoo", help="list the model zoo with each model's validation AP",
                              description="List the shipped detectors (and the ones not trained yet) with their cards.")

@@ -145,8 +145,10 @@ def group_sample(frame: Frame, ego: int, collaborators: Sequence[int], domain: s
 
 
 def group_samples(config: DatasetConfig, domain: str, grid: BEVGrid, frame_stride: int, rng: np.random.Generator,
-                  max_collaborators: int = 3, comm_range: float = 70.0, progress: bool = True) -> list[GroupSample]:
-    """Every agent of every ``frame_stride``-th frame as ego, with 1..3 random connected agents in range."""
+                  max_collaborators: int = 3, comm_range: float = 70.0, progress: bool = True,
+                  exactly: int | None = None) -> list[GroupSample]:
+    """Every agent of every ``frame_stride``-th frame as ego, with 1..3 random connected agents in range
+    (``exactly`` k of them instead: egos with fewer agents in range are skipped)."""
     dataset = SyntheticDataset(config)
     out: list[GroupSample] = []
     idx = [(s, t) for s in range(dataset.num_sequences) for t in range(0, dataset.num_frames, frame_stride)]
@@ -155,9 +157,9 @@ def group_samples(config: DatasetConfig, domain: str, grid: BEVGrid, frame_strid
         for ego in range(frame.num_agents):
             dist = np.hypot(*(frame.agent_poses[:, :2] - frame.agent_poses[ego, :2]).T)
             near = [a for a in np.flatnonzero(dist <= comm_range) if a != ego]
-            if not near:
+            if not near or (exactly is not None and len(near) < exactly):
                 continue
-            k = int(rng.integers(1, min(max_collaborators, len(near)) + 1))
+            k = exactly if exactly is not None else int(rng.integers(1, min(max_collaborators, len(near)) + 1))
             chosen = sorted(rng.choice(near, size=k, replace=False).tolist())
             out.append(group_sample(frame, ego, chosen, domain, grid))
     return out

@@ -1,0 +1,68 @@
+"""The baselines as FusionPolicies: each routes every collaborator the same way (or by metadata)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from hydra_env.env.types import Alignment, Route
+from hydra_env.perception.types import ARCHITECTURES
+from policies.base import RoutePolicy
+
+__all__ = ["CoAlignPolicy", "IntermediateFusion", "LateFusion", "MetadataRouter", "NoFusion"]
+
+
+class NoFusion(RoutePolicy):
+    """The ego alone: every message dropped."""
+
+    name = "no_fusion"
+
+    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
+        return Route.DROP
+
+
+class LateFusion(RoutePolicy):
+    """Every collaborator's boxes, projected with its reported pose, merged by NMS."""
+
+    name = "late"
+
+    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
+        return Route.LATE
+
+
+class IntermediateFusion(RoutePolicy):
+    """Every collaborator's features fused (through ``adapt`` for other architectures): metadata-blind."""
+
+    name = "intermediate"
+
+    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
+        return Route.INTERMEDIATE
+
+
+class CoAlignPolicy(RoutePolicy):
+    """Intermediate fusion of everyone after CoAlign's agent-object pose graph."""
+
+    name = "coalign"
+
+    def __init__(self, smoothing: bool = False) -> None:
+        super().__init__(Alignment.COALIGN, smoothing)
+
+    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
+        return Route.INTERMEDIATE
+
+
+class MetadataRouter(RoutePolicy):
+    """INTERMEDIATE when the claimed architecture is the ego's, else LATE: trusting metadata, which
+    the latent setting (same architecture, incompatible features) defeats."""
+
+    name = "metadata"
+
+    def __init__(self, ego_arch: str = "pointpillars", alignment: Alignment = Alignment.NONE,
+                 smoothing: bool = False) -> None:
+        super().__init__(alignment, smoothing)
+        if ego_arch not in ARCHITECTURES:
+            raise ValueError(f"MetadataRouter: ego_arch must be one of {ARCHITECTURES}; got {ego_arch!r}")
+        self.ego_arch = ARCHITECTURES.index(ego_arch)
+
+    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
+        return Route.INTERMEDIATE if int(observation["architecture"]) == self.ego_arch else Route.LATE

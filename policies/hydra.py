@@ -1,0 +1,74 @@
+"""HyDRA (the paper's policy): route each collaborator by its Soft-AP domain score, align late agents.
+
+Per collaborator and frame, ``S_domain`` = :func:`policies.domain_classifier.soft_ap` between the
+ego's local decoding of its map (``local_detections``, B_pred) and its own boxes (``detections``,
+pseudo GT). ``S_domain >= tau`` -> INTERMEDIATE (homogeneous), else LATE. The ego action runs
+``alignment`` (AG-PGO by default: the stage-1 boxes anchor the late agents' poses) and
+``smoothing``. With ``memory > 0`` the score is a running average over the agent's frames
+(``s <- memory * s + (1 - memory) * S_domain``), which steadies decisions on sparse frames.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from hydra_env.env.types import Alignment, Route
+from policies.base import RoutePolicy
+from policies.domain_classifier import soft_ap
+
+__all__ = ["HyDRA", "domain_score"]
+
+
+def domain_score(observation: Mapping[str, Any], sigma: float = 0.1) -> float:
+    """S_domain of one collaborator observation (masked, padded box arrays as the env packs them)."""
+    pred_mask = np.asarray(observation["local_detections_mask"], dtype=bool)
+    gt_mask = np.asarray(observation["detections_mask"], dtype=bool)
+    pred = np.asarray(observation["local_detections"], dtype=np.float64)[pred_mask]
+    gt = np.asarray(observation["detections"], dtype=np.float64)[gt_mask]
+    return soft_ap(pred[:, :7], pred[:, 7], gt[:, :7], gt[:, 7], sigma).score
+
+
+class HyDRA(RoutePolicy):
+    """Training-free hybrid routing (see the module docstring)."""
+
+    name = "hydra"
+
+    def __init__(self, tau: float = 0.2, sigma: float = 0.1, alignment: Alignment = Alignment.AG_PGO,
+                 smoothing: bool = False, memory: float = 0.0) -> None:
+        super().__init__(alignment, smoothing)
+        if not 0.0 <= tau <= 1.0:
+            raise ValueError(f"HyDRA: tau must be in [0, 1]; got {tau!r}")
+        if not (sigma > 0 and np.isfinite(sigma)):
+            raise ValueError(f"HyDRA: sigma must be a finite number > 0; got {sigma!r}")
+        if not 0.0 <= memory < 1.0:
+            raise ValueError(f"HyDRA: memory must be in [0, 1); got {memory!r}")
+        self.tau, self.sigma, self.memory = float(tau), float(sigma), float(memory)
+        self.scores: dict[str, float] = {}
+        self._frame_scores: dict[str, float] = {}
+
+    def reset(self, env: Any) -> None:
+        super().reset(env)
+        self.scores = {}
+        self._frame_scores = {}
+
+    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
+        s = domain_score(observation, self.sigma)
+        self._frame_scores[agent] = s
+        if self.memory > 0 and agent in self.scores:
+            s = self.memory * self.scores[agent] + (1.0 - self.memory) * s
+        self.scores[agent] = s
+        return Route.INTERMEDIATE if s >= self.tau else Route.LATE
+
+    def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:
+        self._frame_scores = {}
+        actions = super().act(observations, infos)
+        for gone in set(self.scores) - set(observations):
+            del self.scores[gone]
+        return actions
+
+    def explain(self) -> dict[str, Any]:
+        """Routes, this frame's domain scores and the (running) scores the routes used."""
+        return {"routes": dict(self._last), "domain_scores": dict(self._frame_scores), "scores": dict(self.scores)}
