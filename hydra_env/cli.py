@@ -194,6 +194,44 @@ def _train_zoo_parallel(args: argparse.Namespace, names: Sequence[str]) -> int:
     return 0
 
 
+def _csv(kind):  # noqa: ANN001, ANN202
+    def parse(text: str):  # noqa: ANN202
+        try:
+            return tuple(kind(v) for v in text.split(",") if v.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {kind.__name__} values; got {text!r}") from None
+
+    return parse
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import shlex
+    import time
+
+    from tqdm.auto import tqdm
+
+    from hydra_env.bench.experiments import EXPERIMENTS, build_jobs
+    from hydra_env.bench.report import report_markdown, write_outputs
+    from hydra_env.bench.runner import run_jobs
+
+    exp = EXPERIMENTS[args.experiment]
+    presets = args.preset or exp.presets
+    policies = args.policies or exp.policies
+    noises = args.noise if args.noise is not None else exp.noises
+    seeds, frames = args.seeds or exp.seeds, args.frames or exp.frames
+    jobs = build_jobs(presets, policies, noises, seeds, frames)
+    command = "hydra-env " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.command_line is None else args.command_line
+    print(f"bench {exp.name}: {len(jobs)} episodes x {len(policies)} policies ({', '.join(presets)}; noise "
+          f"{', '.join(f'{n:g}' for n in noises)}; {seeds} seeds x {frames} frames) on {args.workers} worker(s)")
+    t0 = time.time()
+    with tqdm(total=len(jobs), desc="episodes", disable=args.quiet) as bar:
+        results = run_jobs(jobs, args.workers, progress=bar.update)
+    summary = write_outputs(results, Path(args.out), command)
+    print(report_markdown(summary))
+    print(f"wrote {args.out}/results.json, results.csv, report.md and plots in {time.time() - t0:.0f} s")
+    return 0
+
+
 def _cmd_eval_zoo(args: argparse.Namespace) -> int:
     from hydra_env.perception import zoo
     from hydra_env.perception.evaluate import fusion_gain, local_decoding_ap
@@ -324,6 +362,26 @@ def build_parser() -> argparse.ArgumentParser:
     _add_training_options(train_zoo)
     _add_collab_steps(train_zoo)
     train_zoo.set_defaults(func=_cmd_train_zoo, save_to_zoo=True)
+
+    from hydra_env.bench.experiments import EXPERIMENTS
+
+    bench = sub.add_parser(
+        "bench", help="run fusion policies on the benchmark and write the paper's tables and plots",
+        description="Policies x presets x pose noise x seeds on the embedded synthetic world; prints the "
+                    "paper-format tables and writes results.json, results.csv, report.md and plots to --out. "
+                    "Experiments: " + "; ".join(f"{k}: {e.description}" for k, e in EXPERIMENTS.items()))
+    bench.add_argument("--experiment", choices=sorted(EXPERIMENTS), default="main", help="experiment (default main)")
+    bench.add_argument("--preset", type=_csv(str), default=None, help="comma-separated presets (arch,latent,churn)")
+    bench.add_argument("--policies", nargs="+", default=None,
+                       help="policy names (no_fusion late intermediate metadata coalign hydra ...), NAME(k=v) or "
+                            "module:Class(k=v)")
+    bench.add_argument("--noise", type=_csv(float), default=None, help="comma-separated pose noise sigmas (0,0.4)")
+    bench.add_argument("--seeds", type=_positive_int, default=None, help="episodes (sequences) per setting")
+    bench.add_argument("--frames", type=_positive_int, default=None, help="frames per episode")
+    bench.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
+    bench.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder (default out/bench)")
+    bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench.set_defaults(func=_cmd_bench, command_line=None)
 
     ev = sub.add_parser("eval-zoo", help="measure local decoding and fusion gain of the zoo (held-out split)",
                         description="The perception acceptance figures: local decoding AP per sender, fusion gain.")

@@ -1,0 +1,1 @@
+"""The benchmark: policy registry, experiments, parallel runner, tables and plots (``hydra-env bench``)."""

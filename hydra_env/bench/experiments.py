@@ -1,0 +1,81 @@
+"""The paper's experiments as job lists for the runner (``hydra-env bench --experiment NAME``).
+
+* ``main``: the architecture and latent tables, clean and at noise 0.4 (the default run);
+* ``noise``: AP vs pose noise (0, 0.2, 0.4, 0.6) on ``latent`` (the paper's noise figure);
+* ``ablation``: domain classifier on/off x AG-PGO on/off at noise 0.4 on ``arch`` (classifier off
+  = every agent LATE, the safe choice without a classifier);
+* ``scalability``: HyDRA and late fusion with 1..8 H_P collaborators: AP and per-step time;
+* ``threshold``: HyDRA over a sweep of ``tau`` (and ``sigma``): AP and routing accuracy;
+* ``churn``: every policy on the ``churn`` preset.
+
+Domain-score statistics and CoAlign vs AG-PGO iteration counts come out of ``main``'s HyDRA runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from hydra_env.bench.policies import PolicySpec, parse_policy
+from hydra_env.bench.runner import Job
+
+__all__ = ["EXPERIMENTS", "Experiment", "build_jobs"]
+
+MAIN_POLICIES = ("no_fusion", "late", "intermediate", "metadata", "coalign", "hydra_coalign", "hydra")
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """Defaults of one experiment (each overridable from the command line)."""
+
+    name: str
+    presets: tuple[str, ...]
+    policies: tuple[str, ...]
+    noises: tuple[float, ...]
+    seeds: int
+    frames: int
+    description: str
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    "main": Experiment("main", ("arch", "latent"), MAIN_POLICIES, (0.0, 0.4), 3, 20,
+                       "architecture and latent tables, clean and sigma 0.4"),
+    "noise": Experiment("noise", ("latent",), ("no_fusion", "late", "intermediate", "coalign", "hydra"),
+                        (0.0, 0.2, 0.4, 0.6), 3, 20, "AP vs pose noise"),
+    "ablation": Experiment("ablation", ("arch",), ("late", "late_agpgo", "hydra_noalign", "hydra"), (0.4,), 3, 20,
+                           "classifier x AG-PGO at sigma 0.4"),
+    "scalability": Experiment("scalability", ("scalability",), ("late", "hydra"), (0.0,), 2, 15,
+                              "1..8 H_P collaborators: AP and per-step time"),
+    "threshold": Experiment("threshold", ("latent", "arch"),
+                            tuple(f"hydra(tau={t}, alignment=0)" for t in (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5))
+                            + tuple(f"hydra(sigma={s}, alignment=0)" for s in (0.02, 0.05, 0.2, 0.5)),
+                            (0.0,), 2, 15, "HyDRA over tau and sigma: AP and routing accuracy"),
+    "churn": Experiment("churn", ("churn",), MAIN_POLICIES, (0.0, 0.4), 3, 30, "agents arriving and leaving"),
+}
+
+
+def build_jobs(presets: Sequence[str], policies: Sequence[str], noises: Sequence[float], seeds: int,
+               frames: int, max_collaborators: int = 8) -> list[Job]:
+    """Jobs of every (preset, noise, seed); preset ``scalability`` expands to 1..max_collaborators H_P agents."""
+    specs: tuple[PolicySpec, ...] = tuple(parse_policy(p) for p in policies)
+    jobs = []
+    for preset in presets:
+        for noise in noises:
+            for seed in range(seeds):
+                if preset == "scalability":
+                    jobs.extend(_scalability_jobs(noise, seed, frames, specs, max_collaborators))
+                else:
+                    jobs.append(Job(preset, float(noise), seed, frames, specs))
+    return jobs
+
+
+def _scalability_jobs(noise: float, seed: int, frames: int, specs: tuple[PolicySpec, ...], k_max: int) -> list[Job]:
+    from hydra_env.config import AgentSpec, ChurnConfig, PoseNoise
+
+    out = []
+    for k in range(1, k_max + 1):
+        churn = ChurnConfig(initial=(AgentSpec("pp-d0-s0"),) * k, leave_out_of_range=False,
+                            pose_noise=PoseNoise.sigma(noise))
+        out.append(Job("latent", noise, seed, frames, specs, overrides=(("churn", churn), ("comm_range", 120.0)),
+                       tag=f"k={k}"))
+    return out

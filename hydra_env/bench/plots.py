@@ -1,0 +1,167 @@
+"""Benchmark plots (matplotlib, Agg): AP vs noise, scalability, domain scores, threshold sweep, BEV examples."""
+
+from __future__ import annotations
+
+import re
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hydra_env.bench.runner import EpisodeResult
+
+__all__ = ["write_plots"]
+
+
+def _figure(ncols: int = 1, width: float = 5.0, height: float = 4.0):  # noqa: ANN202
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width * ncols, height), dpi=110)
+    FigureCanvasAgg(fig)
+    return fig, [fig.add_subplot(1, ncols, i + 1) for i in range(ncols)]
+
+
+def write_plots(summary: dict[str, Any], results: Sequence[EpisodeResult], out: Path) -> list[Path]:
+    """Every plot the results support; returns the files written."""
+    written = []
+    for fn in (_noise_plot, _scalability_plot, _domain_plot, _threshold_plot, _bev_examples):
+        path = fn(summary, results, out)
+        if path is not None:
+            written.append(path)
+    return written
+
+
+def _noise_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
+    by = defaultdict(dict)
+    for (preset, noise, tag, policy), t in summary["tables"].items():
+        if not tag:
+            by[(preset, policy)][noise] = t
+    presets = sorted({p for p, _ in by if len(by[(p, _)]) > 1})
+    if not presets:
+        return None
+    fig, axes = _figure(2 * len(presets))
+    for i, preset in enumerate(presets):
+        for j, iou in enumerate((0.5, 0.7)):
+            ax = axes[2 * i + j]
+            for (p, policy), series in sorted(by.items()):
+                if p != preset:
+                    continue
+                xs = sorted(series)
+                ax.plot(xs, [series[x].get(iou) or 0.0 for x in xs], marker="o", label=policy)
+            ax.set_xlabel("pose noise sigma (m, deg)")
+            ax.set_ylabel(f"total AP@{iou:g}")
+            ax.set_title(f"{preset}: AP@{iou:g} vs pose noise")
+            ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "ap_vs_noise.png"
+    fig.savefig(path)
+    return path
+
+
+def _scalability_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
+    ap, ms = defaultdict(dict), defaultdict(dict)
+    for (preset, noise, tag, policy), t in summary["tables"].items():
+        m = re.fullmatch(r"k=(\d+)", tag or "")
+        if m:
+            ap[policy][int(m.group(1))] = t.get(0.5) or 0.0
+            ms[policy][int(m.group(1))] = summary["step_ms"][(preset, noise, tag, policy)]
+    if not ap:
+        return None
+    fig, (a1, a2) = _figure(2)
+    for policy in sorted(ap):
+        ks = sorted(ap[policy])
+        a1.plot(ks, [ap[policy][k] for k in ks], marker="o", label=policy)
+        a2.plot(ks, [ms[policy][k] for k in ks], marker="o", label=policy)
+    a1.set_xlabel("H_P collaborators")
+    a1.set_ylabel("total AP@0.5")
+    a2.set_xlabel("H_P collaborators")
+    a2.set_ylabel("median step time [ms]")
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "scalability.png"
+    fig.savefig(path)
+    return path
+
+
+def _domain_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
+    scores = defaultdict(list)
+    for r in results:
+        for s in r.steps:
+            for a, v in s.domain_scores.items():
+                if a in s.kinds:
+                    scores[(s.kinds[a], r.job.noise)].append(v)
+    if not scores:
+        return None
+    fig, (ax,) = _figure(1, width=6)
+    keys = sorted(scores)
+    ax.boxplot([scores[k] for k in keys], tick_labels=[f"{k}\nsigma {n:g}" for k, n in keys], showfliers=True)
+    ax.set_ylabel("S_domain (Soft-AP)")
+    ax.set_title("domain scores per agent kind")
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    path = out / "domain_scores.png"
+    fig.savefig(path)
+    return path
+
+
+def _threshold_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
+    pattern = re.compile(r"hydra\((tau|sigma)=([0-9.]+)")
+    acc = summary["routing_accuracy"]
+    series = defaultdict(dict)
+    for (preset, noise, tag, policy), t in summary["tables"].items():
+        m = pattern.match(policy)
+        if m:
+            series[(m.group(1), preset)][float(m.group(2))] = (t.get(0.5) or 0.0, acc.get(policy, np.nan))
+    if not series:
+        return None
+    params = sorted({p for p, _ in series})
+    fig, axes = _figure(len(params))
+    for ax, param in zip(axes, params):
+        for (p, preset), s in sorted(series.items()):
+            if p != param:
+                continue
+            xs = sorted(s)
+            ax.plot(xs, [s[x][0] for x in xs], marker="o", label=f"{preset} AP@0.5")
+        xs_all = sorted({x for (p, _), s in series.items() if p == param for x in s})
+        accs = [np.nanmean([s[x][1] for (p, _), s in series.items() if p == param and x in s]) for x in xs_all]
+        ax.plot(xs_all, accs, "k--", marker="s", label="routing accuracy")
+        ax.set_xlabel(param)
+        ax.set_title(f"HyDRA vs {param}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "threshold_sweep.png"
+    fig.savefig(path)
+    return path
+
+
+def _bev_examples(summary, results, out: Path) -> Path | None:  # noqa: ANN001
+    from hydra_env.data.render import _box_patches
+
+    first = [r for r in results if r.job == results[0].job] if results else []
+    if not first or not first[0].steps:
+        return None
+    t = len(first[0].steps) // 2
+    fig, axes = _figure(len(first), width=3.6, height=3.8)
+    for ax, r in zip(axes, first):
+        s = r.steps[t]
+        _box_patches(ax, s.gt[0].astype(np.float64), "#2ca02c", fill=False, z=3, lw=1.2)
+        _box_patches(ax, s.final[0].astype(np.float64), "#d62728", fill=False, z=4, lw=0.8)
+        ax.plot([0], [0], marker="*", color="black", markersize=10)
+        ax.set_xlim(-48, 48)
+        ax.set_ylim(-48, 48)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"{r.policy}\nAP@0.5 {s.reward:.2f}", fontsize=8)
+    fig.suptitle(f"{results[0].job.preset}, sigma {results[0].job.noise:g}, frame {t}: GT green, final red", fontsize=9)
+    fig.tight_layout()
+    path = out / "bev_examples.png"
+    fig.savefig(path)
+    return path
