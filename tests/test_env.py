@@ -163,9 +163,6 @@ def test_a_rejected_step_leaves_the_env_exactly_as_it_was() -> None:
         ({**good, "ego": [0.0, 0.0]}, ValueError, r"agent 'ego': action must be 2 integers"),
         ({**good, "ego": [3, 0]}, ValueError, r"agent 'ego': alignment 3 out of range"),
         ({**good, "ego": [0, 2]}, ValueError, r"agent 'ego': smoothing 2"),
-        ({**good, "ego": np.array([1, 0])}, NotImplementedError, r"agent 'ego': alignment COALIGN"),
-        ({**good, "ego": np.array([2, 0])}, NotImplementedError, r"agent 'ego': alignment AG_PGO"),
-        ({**good, "ego": np.array([0, 1])}, NotImplementedError, r"agent 'ego': pose smoothing"),
         ([("ego", 0)], ValueError, r"actions must be a dict"),
     ]
     for actions, error, match in bad:
@@ -241,18 +238,20 @@ def test_churn_stress_every_id_once_per_episode() -> None:
     assert episodes >= 40 and joins > 100 and leaves > 100
 
 
-def episode_ap(route_of_kind: dict[str, int], iou: float = 0.5, frames: int = 10) -> float:
+def episode_ap(route_of_kind: dict[str, int], iou: float = 0.5, frames: int = 10, noise: float = 0.0,
+               ego_action: tuple[int, int] = (0, 0)) -> float:
     """Total AP over the same frames (two sequences of the latent preset) under a truth-based routing."""
     from hydra_env.metrics import DetectionAccumulator
 
-    env = make("latent", dataset=DatasetConfig(seed=21, num_sequences=2, num_frames=frames, domains=("d0", "d1", "d2")))
+    env = make("latent", pose_noise=noise,
+               dataset=DatasetConfig(seed=21, num_sequences=2, num_frames=frames, domains=("d0", "d1", "d2")))
     acc = DetectionAccumulator()
     for sequence in range(2):
         obs, infos = env.reset(seed=sequence, options={"sequence": sequence})
         kinds = {a: infos[a]["truth"]["kind"] for a in env.agents[1:]}
         assert sorted(kinds.values()) == ["H_P", "X_P", "X_P"]
         while env.agents:
-            env.step({a: np.array([0, 0]) if a == "ego" else route_of_kind[kinds[a]] for a in env.agents})
+            env.step({a: np.array(ego_action) if a == "ego" else route_of_kind[kinds[a]] for a in env.agents})
             acc.add_frame(env.last.final.boxes, env.last.final.scores, env.last.final.labels, env.last.gt.boxes,
                           env.last.gt.labels)
     return acc.ap(iou)
@@ -264,3 +263,35 @@ def test_fusing_latent_heterogeneous_features_contaminates() -> None:
     blind = episode_ap({"H_P": 2, "X_P": 2})
     oracle = episode_ap({"H_P": 2, "X_P": 1})
     assert blind < oracle - 0.02, (blind, oracle)
+
+
+ORACLE = {"H_P": 2, "X_P": 1}
+
+
+def test_ag_pgo_and_smoothing_raise_ap_under_pose_noise() -> None:
+    """Latent preset, sigma 0.4 (iid), H_P INTERMEDIATE and X_P LATE: AG-PGO raises total AP@0.7 over
+    no alignment, and smoothing on top raises it further; CoAlign is measured beside them."""
+    frames = 20
+    none = episode_ap(ORACLE, 0.7, frames, noise=0.4, ego_action=(0, 0))
+    agpgo = episode_ap(ORACLE, 0.7, frames, noise=0.4, ego_action=(2, 0))
+    smoothed = episode_ap(ORACLE, 0.7, frames, noise=0.4, ego_action=(2, 1))
+    coalign = episode_ap(ORACLE, 0.7, frames, noise=0.4, ego_action=(1, 0))
+    print(f"AP@0.7 none {none:.4f}  coalign {coalign:.4f}  ag_pgo {agpgo:.4f}  ag_pgo+smoothing {smoothed:.4f}")
+    assert agpgo > none + 0.005, (none, agpgo)
+    assert smoothed > agpgo, (agpgo, smoothed)
+
+
+def test_alignment_reports_iterations_and_moves_late_poses_towards_truth() -> None:
+    env = make("latent", pose_noise=0.6)
+    obs, infos = env.reset(seed=9)
+    kinds = {a: infos[a]["truth"]["kind"] for a in env.agents[1:]}
+    err_reported, err_used = [], []
+    while env.agents:
+        _, _, _, _, infos = env.step({a: np.array([2, 0]) if a == "ego" else ORACLE[kinds[a]] for a in env.agents})
+        last = env.last
+        assert infos["ego"]["alignment"] == "AG_PGO" and "ag_pgo" in infos["ego"]["alignment_iterations"]
+        for a, route in last.routes.items():
+            if route.name == "LATE":
+                err_reported.append(np.hypot(*(last.reported[a][:2] - last.true[a][:2])))
+                err_used.append(np.hypot(*(last.used[a][:2] - last.true[a][:2])))
+    assert np.mean(err_used) < 0.5 * np.mean(err_reported), (np.mean(err_reported), np.mean(err_used))

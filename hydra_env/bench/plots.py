@@ -100,7 +100,8 @@ def _domain_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
         return None
     fig, (ax,) = _figure(1, width=6)
     keys = sorted(scores)
-    ax.boxplot([scores[k] for k in keys], tick_labels=[f"{k}\nsigma {n:g}" for k, n in keys], showfliers=True)
+    ax.boxplot([scores[k] for k in keys], showfliers=True)
+    ax.set_xticks(range(1, len(keys) + 1), [f"{k}\nsigma {n:g}" for k, n in keys])  # works on matplotlib 3.7+
     ax.set_ylabel("S_domain (Soft-AP)")
     ax.set_title("domain scores per agent kind")
     ax.grid(alpha=0.3, axis="y")

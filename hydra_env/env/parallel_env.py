@@ -28,7 +28,9 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from hydra_env.collab.alignment import ag_pgo, coalign
 from hydra_env.collab.late import late_fusion
+from hydra_env.collab.smoothing import PoseSmoother
 from hydra_env.config import EnvConfig
 from hydra_env.data.frame import FrameSource
 from hydra_env.data.synthetic import SyntheticDataset
@@ -38,15 +40,14 @@ from hydra_env.env.reward import GroundTruth, StepScore, ground_truth, in_range,
 from hydra_env.env.spaces import (action_space_collaborator, action_space_ego, architecture_index,
                                   observation_space_collaborator, observation_space_ego, pack_detections)
 from hydra_env.env.types import Alignment, Collaborator, Route
-from hydra_env.geometry.transforms import se2_relative, wrap_angle
+from hydra_env.geometry.transforms import se2_compose, se2_relative, wrap_angle
 from hydra_env.metrics import DetectionAccumulator
 from hydra_env.perception.types import Detections
 
 __all__ = ["EGO", "HydraParallelEnv", "StepResult"]
 
 EGO = "ego"
-_IMPLEMENTED_ALIGNMENT = (Alignment.NONE,)
-_IMPLEMENTED_SMOOTHING = (0,)
+_CORRECTION_FLOOR = np.diag([1e-4, 1e-4, 1e-6])  # m^2, m^2, rad^2: a solved pose is never treated as exact
 
 
 @dataclass
@@ -60,6 +61,10 @@ class StepResult:
     routes: dict[str, Route]
     reported: dict[str, np.ndarray]  # agent -> reported pose in the ego frame
     true: dict[str, np.ndarray]  # agent -> true pose in the ego frame
+    used: dict[str, np.ndarray] = field(default_factory=dict)  # agent -> pose the fusion used (after alignment)
+    alignment: Alignment = Alignment.NONE
+    smoothing: bool = False
+    iterations: dict[str, int] = field(default_factory=dict)  # pose-graph iterations per operator
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -108,6 +113,8 @@ class HydraParallelEnv(ParallelEnv):
         self._reported: dict[str, np.ndarray] = {}
         self._last_obs: dict[str, Any] = {}
         self._last_truth: dict[str, dict[str, Any]] = {}
+        self._smoothers: dict[str, PoseSmoother] = {}
+        self._smoothed_at: dict[str, float] = {}
         self.last: StepResult | None = None
         self._viewer: Any = None
 
@@ -159,6 +166,7 @@ class HydraParallelEnv(ParallelEnv):
         self.churn.reset()
         self.last = None
         self._last_truth = {}
+        self._smoothers, self._smoothed_at = {}, {}
         truth = self._truth()
         self.churn.initial(truth, self._rng)
         self.agents = [EGO, *self.churn.live]
@@ -194,6 +202,9 @@ class HydraParallelEnv(ParallelEnv):
         gone = self.churn.departures(truth, self._step)
         departed_obs = {a: self._last_obs[a] for a in gone}
         departed_info = {a: {"truth": self._last_truth.get(a, {}), "left": True} for a in gone}
+        for a in gone:
+            self._smoothers.pop(a, None)
+            self._smoothed_at.pop(a, None)
         new = self.churn.arrivals(truth, self._step, self._rng)
         for a in gone:
             terminations[a] = True
@@ -228,31 +239,51 @@ class HydraParallelEnv(ParallelEnv):
         routes = {a: Route(_discrete(a, actions[a], 3, "route (0 DROP, 1 LATE, 2 INTERMEDIATE)"))
                   for a in self.agents if a != EGO}
         alignment, smoothing = _ego_action(actions[EGO])
-        if alignment not in _IMPLEMENTED_ALIGNMENT:
-            raise NotImplementedError(f"agent 'ego': alignment {alignment.name} ({int(alignment)}) is not available "
-                                      "yet; only 0 NONE runs (pose alignment lands with hydra_env.collab's aligners)")
-        if smoothing not in _IMPLEMENTED_SMOOTHING:
-            raise NotImplementedError("agent 'ego': pose smoothing (1) is not available yet; pass 0 (off)")
         return routes, alignment, bool(smoothing)
 
     def _fuse_and_score(self, routes: dict[str, Route], alignment: Alignment, smoothing: bool) -> StepResult:
+        """Alignment, stage 1, AG-PGO, smoothing, stage 2 and the score of the current frame."""
         p, cfg = self.perception, self.config
         s, t = self._sequence, self.frame_index
         truth = self._truth()
         timings: dict[str, float] = {}
-        t0 = time.perf_counter()
+        iterations: dict[str, int] = {}
         inter = [a for a, r in routes.items() if r == Route.INTERMEDIATE]
         late = [a for a, r in routes.items() if r == Route.LATE]
-        rel = {a: self._relative_reported(a) for a in routes}
+        reported = {a: self._relative_reported(a) for a in routes}
+        poses = dict(reported)
+        corrections: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        if alignment == Alignment.COALIGN and inter + late:  # before stage 1: serves both branches
+            t0 = time.perf_counter()
+            members = inter + late
+            ego_boxes = p.message(s, t, 0, p.ego_info.name, self.ego_domain).detections
+            res = coalign(ego_boxes, [(self._message(a).detections, reported[a]) for a in members])
+            corrections.update({a: (res.poses[i], res.covariance[i]) for i, a in enumerate(members) if res.corrected[i]})
+            iterations["coalign"] = res.iterations
+            timings["coalign"] = (time.perf_counter() - t0) * 1e3
+        for a in inter:  # intermediate agents: CoAlign's correction, smoothed if asked
+            poses[a] = self._pose_for(a, reported[a], corrections.get(a), smoothing)
+        t0 = time.perf_counter()
         if inter:
             ego_f = p.message(s, t, 0, p.ego_info.name, self.ego_domain).features
             maps = [p.adapted(s, t, self._entity(a), self.churn.live[a].model, self.churn.live[a].domain) for a in inter]
-            stage1 = p.collaborative.fuse(ego_f, maps, np.array([rel[a] for a in inter]), cfg.score_threshold)
+            stage1 = p.collaborative.fuse(ego_f, maps, np.array([poses[a] for a in inter]), cfg.score_threshold)
         else:
             stage1 = p.ego_alone(s, t, self.ego_domain)
         timings["stage1"] = (time.perf_counter() - t0) * 1e3
+        if alignment == Alignment.AG_PGO and late:  # after stage 1: its boxes anchor the late agents
+            t0 = time.perf_counter()
+            res = ag_pgo(stage1, [(self._message(a).detections, reported[a]) for a in late])
+            corrections.update({a: (res.poses[i], res.covariance[i]) for i, a in enumerate(late) if res.corrected[i]})
+            iterations["ag_pgo"] = res.iterations
+            timings["ag_pgo"] = (time.perf_counter() - t0) * 1e3
+        for a in late:
+            poses[a] = self._pose_for(a, reported[a], corrections.get(a), smoothing)
+        for a, r in routes.items():  # dropped agents: keep their filters tracking
+            if r == Route.DROP:
+                self._pose_for(a, reported[a], None, smoothing)
         t0 = time.perf_counter()
-        late_msgs = [(self._message(a).detections, rel[a]) for a in late]
+        late_msgs = [(self._message(a).detections, poses[a]) for a in late]
         final = late_fusion(stage1, late_msgs, cfg.late_score_threshold, cfg.nms_iou)
         final = final.select(in_range(final.boxes, cfg.eval_range))
         timings["stage2"] = (time.perf_counter() - t0) * 1e3
@@ -261,7 +292,34 @@ class HydraParallelEnv(ParallelEnv):
         score = score_step(final, gt, cfg.reward_iou, self.accumulator)
         timings["score"] = (time.perf_counter() - t0) * 1e3
         true = {a: self._relative_true(a, truth) for a in routes}
-        return StepResult(stage1, final, gt, score, routes, rel, true, timings)
+        return StepResult(stage1, final, gt, score, routes, reported, true, poses, alignment, smoothing, iterations,
+                          timings)
+
+    def _pose_for(self, agent: str, reported: np.ndarray, correction: tuple[np.ndarray, np.ndarray] | None,
+                  smoothing: bool) -> np.ndarray:
+        """Pose (ego frame) that places ``agent``'s message: the correction if any, else the reported
+        pose; with ``smoothing`` the agent's Kalman filter output. Every live agent's filter steps
+        once per frame (with the reported pose and the correction), whatever the flag, so that
+        switching smoothing on finds a filter that has tracked the agent all along."""
+        ego_pose = self._truth().agent_poses[0]
+        noise = self.churn.live[agent].noise_state.noise  # the nominal accuracy the agent's localisation claims
+        pos_var = max(noise.pos_std, 0.05) ** 2
+        yaw_var = np.deg2rad(max(noise.rot_std, 0.05)) ** 2
+        reported_cov = np.diag([pos_var, pos_var, yaw_var])
+        world_reported = se2_compose(ego_pose, reported)
+        world_corr = None if correction is None else se2_compose(ego_pose, correction[0])
+        corr_cov = None if correction is None else _rotate_cov(correction[1], ego_pose[2]) + _CORRECTION_FLOOR
+        now = float(self._truth().timestamp)
+        f = self._smoothers.get(agent)
+        if f is None:
+            f = self._smoothers[agent] = PoseSmoother(world_reported, reported_cov)
+            smoothed = f.pose if world_corr is None else f.step(None, None, world_corr, corr_cov, dt=0.0)
+        else:
+            smoothed = f.step(world_reported, reported_cov, world_corr, corr_cov, dt=max(now - self._smoothed_at[agent], 0.0))
+        self._smoothed_at[agent] = now
+        if smoothing:
+            return se2_relative(ego_pose, smoothed)
+        return reported if correction is None else np.asarray(correction[0], dtype=np.float64)
 
     # -- observation ------------------------------------------------------------------------
     def _truth(self):  # noqa: ANN202
@@ -302,7 +360,7 @@ class HydraParallelEnv(ParallelEnv):
         obs: dict[str, Any] = {EGO: {
             **pack_detections("detections", ego_msg.detections, k),
             "num_collaborators": len(self.churn.live),
-            "action_mask": (_mask(3, [int(a) for a in _IMPLEMENTED_ALIGNMENT]), _mask(2, list(_IMPLEMENTED_SMOOTHING))),
+            "action_mask": (np.ones(3, dtype=np.int8), np.ones(2, dtype=np.int8)),
         }}
         for a, c in self.churn.live.items():
             e = self._entity(a)
@@ -334,9 +392,9 @@ class HydraParallelEnv(ParallelEnv):
 
     def _ego_step_info(self, r: StepResult) -> dict[str, Any]:
         return {"ap": r.score.ap, "reward_defined": r.score.defined, "num_gt": len(r.gt.boxes),
-                "routes": {a: route.name for a, route in r.routes.items()}, "alignment": "NONE",
-                "smoothing": False, "timings_ms": dict(r.timings_ms), "num_final": len(r.final),
-                "failed_joins": self.churn.failed_joins}
+                "routes": {a: route.name for a, route in r.routes.items()}, "alignment": r.alignment.name,
+                "smoothing": r.smoothing, "alignment_iterations": dict(r.iterations),
+                "timings_ms": dict(r.timings_ms), "num_final": len(r.final), "failed_joins": self.churn.failed_joins}
 
     # -- rendering --------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:
@@ -360,10 +418,11 @@ class HydraParallelEnv(ParallelEnv):
             self._viewer = None
 
 
-def _mask(n: int, allowed: list[int]) -> np.ndarray:
-    m = np.zeros(n, dtype=np.int8)
-    m[allowed] = 1
-    return m
+def _rotate_cov(cov: np.ndarray, yaw: float) -> np.ndarray:
+    """An ego-frame pose covariance expressed in the world frame (rotate its x, y block by ``yaw``)."""
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    r = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+    return r @ np.asarray(cov, dtype=np.float64) @ r.T
 
 
 def _discrete(agent: str, value: Any, n: int, what: str) -> int:
