@@ -120,6 +120,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_zoo(args: argparse.Namespace) -> int:
+    from hydra_env.perception.train_config import TrainConfig
     from hydra_env.perception.zoo import ZOO_SPECS
 
     names = args.only or list(ZOO_SPECS)
@@ -130,9 +131,11 @@ def _cmd_train_zoo(args: argparse.Namespace) -> int:
         return _train_zoo_parallel(args, names)
     for name in names:
         spec = ZOO_SPECS[name]
-        command = (f"hydra-env train --arch {spec.arch} --domain {spec.domain} --seed {spec.seed} --steps {args.steps} "
+        steps = args.steps or spec.steps or TrainConfig().steps
+        command = (f"hydra-env train --arch {spec.arch} --domain {spec.domain} --seed {spec.seed} --steps {steps} "
                    f"--batch-size {args.batch_size} --train-sequences {args.train_sequences} --save-to-zoo")
-        _train_and_save(_train_config(args, spec.arch, spec.domain, spec.seed, name), args, command)
+        model_args = argparse.Namespace(**{**vars(args), "steps": steps})
+        _train_and_save(_train_config(model_args, spec.arch, spec.domain, spec.seed, name), model_args, command)
         if spec.collaborative:
             joint = argparse.Namespace(**{**vars(args), "arch": spec.arch, "domain": spec.domain, "seed": spec.seed})
             _cmd_train_collaborative(joint, name)
@@ -140,7 +143,8 @@ def _cmd_train_zoo(args: argparse.Namespace) -> int:
 
 
 _TRAIN_COST = {"pointpillars": 1.0, "second": 1.3, "voxelnet": 1.1}
-"""Relative training time per model (measured, 2000 steps), to balance parallel lanes."""
+"""Relative training time per 2000 steps by architecture (measured), to balance parallel lanes; the
+joint fusion training of a collaborative model adds about 1.2 of that."""
 
 
 def _zoo_lanes(names: Sequence[str], jobs: int) -> list[list[str]]:
@@ -149,7 +153,7 @@ def _zoo_lanes(names: Sequence[str], jobs: int) -> list[list[str]]:
 
     def cost(n: str) -> float:
         spec = ZOO_SPECS[n]
-        return _TRAIN_COST[spec.arch] * (2.2 if spec.collaborative else 1.0)
+        return _TRAIN_COST[spec.arch] * (spec.steps or 2000) / 2000 + (1.2 if spec.collaborative else 0.0)
 
     lanes: list[list[str]] = [[] for _ in range(min(jobs, len(names)))]
     load = [0.0] * len(lanes)
@@ -171,7 +175,7 @@ def _train_zoo_parallel(args: argparse.Namespace, names: Sequence[str]) -> int:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     threads = max(1, (os.cpu_count() or 1) // len(lanes))
-    passthrough = ["--steps", str(args.steps), "--batch-size", str(args.batch_size), "--train-sequences",
+    passthrough = [*(["--steps", str(args.steps)] if args.steps else []), "--batch-size", str(args.batch_size), "--train-sequences",
                    str(args.train_sequences), "--out-dir", str(args.out_dir), "--collab-steps", str(args.collab_steps),
                    "--quiet", *(["--no-resume"] if args.no_resume else []),
                    *(["--zoo-dir", str(args.zoo_dir)] if args.zoo_dir is not None else [])]
@@ -273,11 +277,15 @@ def _cmd_zoo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_training_options(p: argparse.ArgumentParser) -> None:
+def _add_training_options(p: argparse.ArgumentParser, per_model_steps: bool = False) -> None:
     from hydra_env.perception.train_config import TrainConfig
 
     d = TrainConfig()
-    p.add_argument("--steps", type=_positive_int, default=d.steps, help=f"optimizer steps (default {d.steps})")
+    if per_model_steps:
+        p.add_argument("--steps", type=_positive_int, default=None,
+                       help=f"optimizer steps of every model (default: each model's own, {d.steps} unless its spec says)")
+    else:
+        p.add_argument("--steps", type=_positive_int, default=d.steps, help=f"optimizer steps (default {d.steps})")
     p.add_argument("--batch-size", type=_positive_int, default=d.batch_size, help=f"batch size (default {d.batch_size})")
     p.add_argument("--train-sequences", type=_positive_int, default=d.train_sequences,
                    help=f"sequences of the training split (default {d.train_sequences})")
@@ -359,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_zoo.add_argument("--jobs", type=_positive_int, default=1,
                            help="parallel training processes, the CPU threads split between them (default 1; "
                                 "2 reproduces the shipped zoo fastest on 2 cores)")
-    _add_training_options(train_zoo)
+    _add_training_options(train_zoo, per_model_steps=True)
     _add_collab_steps(train_zoo)
     train_zoo.set_defaults(func=_cmd_train_zoo, save_to_zoo=True)
 

@@ -47,6 +47,7 @@ class ZooSpec:
     seed: int
     role: str  # the agent kind it plays in the paper's settings
     collaborative: bool = False  # also jointly trained with the ego's fusion net (hydra-env train --collaborative)
+    steps: int | None = None  # optimizer steps, if not TrainConfig's default (2000)
 
 
 ZOO_SPECS: dict[str, ZooSpec] = {
@@ -55,8 +56,8 @@ ZOO_SPECS: dict[str, ZooSpec] = {
     "pp-d1-s1": ZooSpec("pointpillars", "d1", 1, "X_P: PointPillars trained independently on domain d1"),
     "pp-d2-s2": ZooSpec("pointpillars", "d2", 2, "X_P: PointPillars trained independently on domain d2"),
     "pp-d0-s7": ZooSpec("pointpillars", "d0", 7, "X_P: the ego's domain, another seed only (hardest latent case)"),
-    "second-d0-s3": ZooSpec("second", "d0", 3, "X_S: architecture-heterogeneous (SECOND)"),
-    "voxelnet-d0-s4": ZooSpec("voxelnet", "d0", 4, "X_V: architecture-heterogeneous (VoxelNet)"),
+    "second-d0-s3": ZooSpec("second", "d0", 3, "X_S: architecture-heterogeneous (SECOND)", steps=3000),
+    "voxelnet-d0-s4": ZooSpec("voxelnet", "d0", 4, "X_V: architecture-heterogeneous (VoxelNet)", steps=3000),
 }
 
 
