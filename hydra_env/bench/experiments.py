@@ -77,5 +77,5 @@ def _scalability_jobs(noise: float, seed: int, frames: int, specs: tuple[PolicyS
         churn = ChurnConfig(initial=(AgentSpec("pp-d0-s0"),) * k, leave_out_of_range=False,
                             pose_noise=PoseNoise.sigma(noise))
         out.append(Job("latent", noise, seed, frames, specs, overrides=(("churn", churn), ("comm_range", 120.0)),
-                       tag=f"k={k}"))
+                       tag=f"k={k}", scenario=(("num_cavs", (k_max + 2, k_max + 2)), ("num_rsus", (2, 2)))))
     return out

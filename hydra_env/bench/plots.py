@@ -64,11 +64,15 @@ def _noise_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
 
 def _scalability_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
     ap, ms = defaultdict(dict), defaultdict(dict)
+    mean_k = defaultdict(list)  # collaborators actually present (fewer than asked when the world lacks agents)
+    for r in results:
+        if re.fullmatch(r"k=\d+", r.job.tag or ""):
+            mean_k[(r.job.tag, r.policy)].extend(s.collaborators for s in r.steps)
     for (preset, noise, tag, policy), t in summary["tables"].items():
-        m = re.fullmatch(r"k=(\d+)", tag or "")
-        if m:
-            ap[policy][int(m.group(1))] = t.get(0.5) or 0.0
-            ms[policy][int(m.group(1))] = summary["step_ms"][(preset, noise, tag, policy)]
+        if re.fullmatch(r"k=\d+", tag or ""):
+            k = float(np.mean(mean_k[(tag, policy)]))
+            ap[policy][k] = t.get(0.5) or 0.0
+            ms[policy][k] = summary["step_ms"][(preset, noise, tag, policy)]
     if not ap:
         return None
     fig, (a1, a2) = _figure(2)
@@ -76,9 +80,9 @@ def _scalability_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN0
         ks = sorted(ap[policy])
         a1.plot(ks, [ap[policy][k] for k in ks], marker="o", label=policy)
         a2.plot(ks, [ms[policy][k] for k in ks], marker="o", label=policy)
-    a1.set_xlabel("H_P collaborators")
+    a1.set_xlabel("H_P collaborators (mean present)")
     a1.set_ylabel("total AP@0.5")
-    a2.set_xlabel("H_P collaborators")
+    a2.set_xlabel("H_P collaborators (mean present)")
     a2.set_ylabel("median step time [ms]")
     for a in (a1, a2):
         a.grid(alpha=0.3)

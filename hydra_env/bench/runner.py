@@ -40,6 +40,7 @@ class Job:
     policies: tuple[PolicySpec, ...]
     overrides: tuple[tuple[str, Any], ...] = ()  # extra EnvConfig fields (e.g. churn for scalability)
     tag: str = ""  # experiment label (e.g. number of collaborators)
+    scenario: tuple[tuple[str, Any], ...] = ()  # ScenarioConfig fields of the episode's world (e.g. more CAVs)
 
 
 @dataclass
@@ -66,8 +67,12 @@ class EpisodeResult:
 
 
 def _dataset(job: Job) -> DatasetConfig:
+    from dataclasses import replace
+
+    from hydra_env.world.scenario import ScenarioConfig
+
     return DatasetConfig(seed=BENCH_DATA_SEED, num_sequences=job.seed + 1, num_frames=job.frames,
-                         domains=("d0", "d1", "d2"))
+                         domains=("d0", "d1", "d2"), scenario=replace(ScenarioConfig(), **dict(job.scenario)))
 
 
 def run_job(job: Job) -> list[EpisodeResult]:
