@@ -247,6 +247,8 @@ def _cmd_eval_zoo(args: argparse.Namespace) -> int:
     for r in local_decoding_ap(ego, senders, max_views=args.views, root=args.zoo_dir):
         fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
         print(f"{r.sender:<16}{r.views:>6}{fmt(r.own_ap):>11}{fmt(r.local_ap):>16}")
+    if args.no_fusion:
+        return 0
     alone, fused, n = fusion_gain(ego, k=args.collaborators)
     print(f"\nfusion, ego + {args.collaborators} H_P collaborators, clean poses, {n} held-out groups where "
           "collaborators see objects the ego cannot:")
@@ -397,6 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--senders", nargs="+", default=None, help="sender models (default: the whole zoo)")
     ev.add_argument("--views", type=_positive_int, default=40, help="held-out views per sender (default 40)")
     ev.add_argument("--collaborators", type=_positive_int, default=2, help="H_P collaborators fused (default 2)")
+    ev.add_argument("--no-fusion", action="store_true", help="local decoding only (skip the fusion-gain groups)")
     ev.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder (default: the package's)")
     ev.set_defaults(func=_cmd_eval_zoo)
 

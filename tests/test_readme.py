@@ -18,7 +18,7 @@ def test_readme_has_two_one_line_commands_at_top():
     assert len(commands) == 2
     assert all("\n" not in c for c in commands), "each Quickstart command must be one copy-paste line"
     main_job, tests = commands
-    assert "pip install" in main_job and "hydra-env" in main_job
+    assert "pip install" in main_job and main_job.endswith("hydra-env bench")  # the benchmark is the main job
     assert "pip install" in tests and "pytest" in tests
 
 
