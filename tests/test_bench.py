@@ -43,3 +43,13 @@ def test_short_bench_run_writes_tables_and_hydra_routes_by_kind(tmp_path: Path) 
     assert summary["routing_accuracy"]["hydra(alignment=0)"] > 0.9
     report = (tmp_path / "report.md").read_text()
     assert report.count("| Method |") == 1 and "**" in report
+
+
+def test_bench_on_churn_acts_only_for_live_agents() -> None:
+    """Departing agents' last observations come back with the step; policies must not act for them."""
+    jobs = build_jobs(["churn"], ["late", "hydra(alignment=0)"], [0.0], seeds=1, frames=12)
+    results = run_jobs(jobs, workers=1)
+    assert len(results) == 2 and all(len(r.steps) == 12 for r in results)
+    present = [set(s.routes) for s in results[0].steps]
+    departures = sum(len(a - b) for a, b in zip(present, present[1:]))
+    assert departures > 0  # agents left mid-episode (their last observations came back with the step)

@@ -90,7 +90,9 @@ def run_job(job: Job) -> list[EpisodeResult]:
         policy.reset(env)
         while env.agents:
             kinds = {a: infos[a]["truth"]["kind"] for a in env.agents if a != "ego"}
-            actions = policy.act(obs, public_infos(infos))
+            live = set(env.agents)  # obs/infos also hold the last entries of agents that just left
+            actions = policy.act({a: o for a, o in obs.items() if a in live},
+                                 public_infos({a: i for a, i in infos.items() if a in live}))
             explain = policy.explain() if hasattr(policy, "explain") else {}
             obs, rewards, _, _, infos = env.step(actions)
             last = env.last
