@@ -16,39 +16,31 @@ class NoFusion(RoutePolicy):
     """The ego alone: every message dropped."""
 
     name = "no_fusion"
-
-    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
-        return Route.DROP
+    fixed_route = Route.DROP
 
 
 class LateFusion(RoutePolicy):
     """Every collaborator's boxes, projected with its reported pose, merged by NMS."""
 
     name = "late"
-
-    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
-        return Route.LATE
+    fixed_route = Route.LATE
 
 
 class IntermediateFusion(RoutePolicy):
     """Every collaborator's features fused (through ``adapt`` for other architectures): metadata-blind."""
 
     name = "intermediate"
-
-    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
-        return Route.INTERMEDIATE
+    fixed_route = Route.INTERMEDIATE
 
 
 class CoAlignPolicy(RoutePolicy):
     """Intermediate fusion of everyone after CoAlign's agent-object pose graph."""
 
     name = "coalign"
+    fixed_route = Route.INTERMEDIATE
 
     def __init__(self, smoothing: bool = False) -> None:
         super().__init__(Alignment.COALIGN, smoothing)
-
-    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
-        return Route.INTERMEDIATE
 
 
 class MetadataRouter(RoutePolicy):

@@ -37,9 +37,11 @@ def public_infos(infos: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, 
 
 
 class RoutePolicy:
-    """Base of the simple policies: one route per collaborator from :meth:`route`, a fixed ego action."""
+    """Base of the simple policies: one route per collaborator from :meth:`route` (``fixed_route``
+    for every agent unless overridden), a fixed ego action."""
 
     name = "route"
+    fixed_route: Route | None = None
 
     def __init__(self, alignment: Alignment = Alignment.NONE, smoothing: bool = False) -> None:
         self.alignment = Alignment(alignment)
@@ -50,7 +52,9 @@ class RoutePolicy:
         self._last = {}
 
     def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
-        raise NotImplementedError
+        if self.fixed_route is None:
+            raise NotImplementedError(f"{type(self).__name__} sets neither fixed_route nor route()")
+        return self.fixed_route
 
     def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:  # noqa: ARG002
         actions: dict[str, Any] = {EGO: np.array([int(self.alignment), int(self.smoothing)], dtype=np.int64)}

@@ -91,21 +91,25 @@ class Frame:
         sensors). This is what the GT rule (hit by >= ``min_gt_points`` points) is evaluated on.
         """
         hit = [self.scan(a, domain if isinstance(domain, str) else domain[a]).hit_ids for a in agents]
-        ids = np.concatenate(hit) if hit else np.zeros(0, dtype=np.int64)
-        order = np.argsort(self.object_ids, kind="stable")
-        sorted_ids = self.object_ids[order]
-        pos = np.searchsorted(sorted_ids, ids)
-        valid = pos < len(sorted_ids)
-        valid[valid] = sorted_ids[pos[valid]] == ids[valid]
-        counts = np.zeros(self.num_objects, dtype=np.int64)
-        counts[order] = np.bincount(pos[valid], minlength=len(sorted_ids))
-        return counts
+        return count_hits(self.object_ids, np.concatenate(hit) if hit else np.zeros(0, dtype=np.int64))
 
     def world_points(self, agent: int, domain: str) -> np.ndarray:
         """The agent's points mapped to the world frame with its true pose, ``(N, 4)`` float64."""
         out = se2_transform_points(self.agent_poses[agent], self.scan(agent, domain).points)
         out[:, 2] += self.agent_sensor_heights[agent]
         return out
+
+
+def count_hits(object_ids: np.ndarray, hit_ids: np.ndarray) -> np.ndarray:
+    """``(N,)`` how many of ``hit_ids`` fall on each of ``object_ids`` (other ids, e.g. ground, ignored)."""
+    order = np.argsort(object_ids, kind="stable")
+    sorted_ids = object_ids[order]
+    pos = np.searchsorted(sorted_ids, hit_ids)
+    valid = pos < len(sorted_ids)
+    valid[valid] = sorted_ids[pos[valid]] == hit_ids[valid]
+    counts = np.zeros(len(object_ids), dtype=np.int64)
+    counts[order] = np.bincount(pos[valid], minlength=len(sorted_ids))
+    return counts
 
 
 class FrameSource(ABC):

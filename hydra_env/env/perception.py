@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
-from hydra_env.data.frame import Frame, FrameSource
+from hydra_env.data.frame import Frame, FrameSource, count_hits
 from hydra_env.perception import zoo
 from hydra_env.perception.adapt import adapt_to
 from hydra_env.perception.detector import Detector
@@ -151,13 +151,7 @@ class Perception:
         """``(N,)`` points of the scan on each object of the frame (object order of the frame)."""
         def compute() -> np.ndarray:
             scan = self.source.scan(sequence, index, entity, domain)
-            ids = self.truth(sequence, index).object_ids
-            order = np.argsort(ids)
-            pos = np.searchsorted(ids[order], scan.hit_ids)
-            valid = (pos < len(ids)) & (ids[order][np.minimum(pos, len(ids) - 1)] == scan.hit_ids)
-            counts = np.zeros(len(ids), dtype=np.int64)
-            counts[order] = np.bincount(pos[valid], minlength=len(ids))
-            return counts
+            return count_hits(self.truth(sequence, index).object_ids, scan.hit_ids)
 
         return self.cache.get(("hits", sequence, index, entity, domain), compute)
 

@@ -52,6 +52,3 @@ class Collaborator:
     leaves_step: int | None  # the step at whose end its lifetime is over (None: stays)
     noise_state: "object"  # a PoseNoiseProcess
 
-
-def as_pose(value: np.ndarray) -> np.ndarray:
-    return np.asarray(value, dtype=np.float64).reshape(3)
