@@ -1,6 +1,7 @@
 """Inference time of every detector: encode (the message) + decode (its own boxes) of one frame.
 
-Budget: at most 30 ms per model on the project machine (2 threads). Uses the zoo's weights where
+Budget: at most 30 ms per model on the project machine (2 threads). Compare with the allocator
+left alone: ``HYDRA_ENV_MALLOC_TUNING=0 python benchmarks/bench_detectors.py`` (see hydra_env/runtime.py). Uses the zoo's weights where
 they ship (a trained head decodes far fewer peaks than a random one), fresh weights otherwise.
 
     python benchmarks/bench_detectors.py [--repeats 20] [--threads 2]
@@ -18,6 +19,7 @@ from hydra_env.data import DatasetConfig, SyntheticDataset
 from hydra_env.perception import zoo
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.grid import base_frame_points
+from hydra_env.runtime import malloc_tuned
 
 ARCHS = {"pointpillars": "pp-d0-s0", "second": "second-d0-s3", "voxelnet": "voxelnet-d0-s4"}
 
@@ -38,7 +40,7 @@ def main() -> None:
     frame = SyntheticDataset(DatasetConfig(seed=9000, num_sequences=1, num_frames=1)).frame(0, 0)
     clouds = [base_frame_points(frame.scan(a, "d0").points, frame.agent_sensor_heights[a])
               for a in range(frame.num_agents)]
-    print(f"{frame.num_agents} scans, {np.mean([len(c) for c in clouds]):.0f} points on average; "
+    print(f"{frame.num_agents} scans, {np.mean([len(c) for c in clouds]):.0f} points on average; allocator tuned: {malloc_tuned()}; "
           f"median of {args.repeats} runs per scan, {args.threads} threads")
     print(f"{'arch':<13}{'weights':<22}{'params':>9}{'MB':>6}{'encode ms':>11}{'decode ms':>11}{'total ms':>10}")
     for arch in ARCHS:
