@@ -28,3 +28,15 @@ def parallel_env(preset: str = "latent", pose_noise: float = 0.0, seed: int | No
         raise ValueError(f"pass either config or EnvConfig overrides, not both; got overrides {sorted(overrides)}")
     cfg = config if config is not None else make_config(preset, pose_noise, **overrides)
     return HydraParallelEnv(cfg, source=source, render_mode=render_mode, seed=seed)
+
+
+def _register_gymnasium() -> None:
+    """Make ``gymnasium.make("hydra_env/CentralRouter-v0", ...)`` work after ``import hydra_env``
+    (the entry point is a string: nothing heavy is imported until the env is made)."""
+    import gymnasium
+
+    if "hydra_env/CentralRouter-v0" not in gymnasium.registry:
+        gymnasium.register(id="hydra_env/CentralRouter-v0", entry_point="hydra_env.env.central:CentralRouterEnv")
+
+
+_register_gymnasium()

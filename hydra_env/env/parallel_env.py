@@ -265,9 +265,8 @@ class HydraParallelEnv(ParallelEnv):
             poses[a] = self._pose_for(a, reported[a], corrections.get(a), smoothing)
         t0 = time.perf_counter()
         if inter:
-            ego_f = p.message(s, t, 0, p.ego_info.name, self.ego_domain).features
-            maps = [p.adapted(s, t, self._entity(a), self.churn.live[a].model, self.churn.live[a].domain) for a in inter]
-            stage1 = p.collaborative.fuse(ego_f, maps, np.array([poses[a] for a in inter]), cfg.score_threshold)
+            members = [(self._entity(a), self.churn.live[a].model, self.churn.live[a].domain) for a in inter]
+            stage1 = p.stage1(s, t, self.ego_domain, members, np.array([poses[a] for a in inter]))
         else:
             stage1 = p.ego_alone(s, t, self.ego_domain)
         timings["stage1"] = (time.perf_counter() - t0) * 1e3

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -28,6 +28,10 @@ from hydra_env.env.types import Message
 __all__ = ["CacheStats", "LRUCache", "Perception"]
 
 T = TypeVar("T")
+
+STAGE1_ENTRIES = 1024
+"""Stage-1 results kept (a few kB each, in their own LRU: noisy poses miss, and their entries must
+not evict the feature maps)."""
 
 
 def _nbytes(value: Any) -> int:
@@ -120,6 +124,7 @@ class Perception:
         self.ego_info: ModelInfo = self.collaborative.info
         self._models: dict[str, Detector] = {ego_model: self.collaborative.detector}
         self.cache = LRUCache(cache_entries, None if cache_mb is None else int(cache_mb * 2**20))
+        self.stage1_cache = LRUCache(min(cache_entries, STAGE1_ENTRIES))
 
     # -- models -----------------------------------------------------------------------------
     def model(self, name: str) -> Detector:
@@ -186,6 +191,22 @@ class Perception:
             return adapt_to(msg.features, msg.info, self.ego_info)
 
         return self.cache.get(("adapted", sequence, index, entity, model, domain), compute)
+
+    @torch.no_grad()
+    def stage1(self, sequence: int, index: int, domain: str, members: Sequence[tuple[int, str, str]],
+               poses: np.ndarray) -> Detections:
+        """Intermediate fusion of the ego's map with ``members`` ``(entity, model, domain)`` placed at
+        ``poses`` ``(M, 3)`` (ego frame). Cached on the exact pose values: a frame replayed with the
+        same routes and poses (clean or fixed-bias noise, as when training a router) is fused once."""
+        poses = np.ascontiguousarray(poses, dtype=np.float64)
+
+        def compute() -> Detections:
+            ego_f = self.message(sequence, index, 0, self.ego_info.name, domain).features
+            maps = [self.adapted(sequence, index, e, m, d) for e, m, d in members]
+            return self.collaborative.fuse(ego_f, maps, poses, self.score_threshold)
+
+        key = ("stage1", sequence, index, domain, tuple(members), poses.tobytes())
+        return self.stage1_cache.get(key, compute)
 
     @torch.no_grad()
     def ego_alone(self, sequence: int, index: int, domain: str) -> Detections:

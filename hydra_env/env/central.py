@@ -1,0 +1,100 @@
+"""`CentralRouterEnv`: the benchmark as a single-agent Gymnasium env, one central router acting.
+
+The router picks every slot's route and the ego's alignment in one ``MultiDiscrete`` action
+``[route slot_0 .. route slot_{N-1}, alignment]`` (routes ``0 DROP, 1 LATE, 2 INTERMEDIATE``,
+alignment ``0 NONE, 1 COALIGN, 2 AG_PGO``; smoothing is fixed at construction). It observes the
+:class:`~hydra_env.env.router_features.RouterObservation` ``Dict`` (per-slot feature rows,
+presence, ego features, ``action_mask``); the reward is the step's AP at the config's
+``reward_iou`` (0.0 on frames without ground truth; ``info["reward_defined"]`` says which).
+Episodes end by truncation when the sequence ends. Registered as ``hydra_env/CentralRouter-v0``:
+
+    import gymnasium, hydra_env
+    env = gymnasium.make("hydra_env/CentralRouter-v0", preset="churn", slots=4, pose_noise=0.4)
+    vec = gymnasium.make_vec("hydra_env/CentralRouter-v0", num_envs=2, preset="latent")
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from hydra_env.env.router_features import RouterObservation
+from hydra_env.env.wrappers import EGO, FixedSlots, slot_name
+
+__all__ = ["ENV_ID", "CentralRouterEnv"]
+
+ENV_ID = "hydra_env/CentralRouter-v0"
+"""Gymnasium id (registered by ``import hydra_env``)."""
+
+
+class CentralRouterEnv(gym.Env):
+    """One router for all collaborators (see the module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, preset: str = "churn", slots: int = 4, pose_noise: float = 0.0, smoothing: bool = False,
+                 render_mode: str | None = None, config: Any = None, source: Any = None, **overrides: Any) -> None:
+        import hydra_env
+
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None; got {render_mode!r}")
+        self.render_mode = render_mode
+        base = hydra_env.parallel_env(preset, pose_noise=pose_noise, render_mode=render_mode, config=config,
+                                      source=source, **overrides)
+        self.parallel = FixedSlots(base, slots)
+        self.slots = slots
+        self.smoothing = bool(smoothing)
+        self.view = RouterObservation.for_env(base, slots)
+        self.observation_space = self.view.space()
+        self.action_space = spaces.MultiDiscrete(np.full(slots + 1, 3, dtype=np.int64))
+        self._obs: dict[str, np.ndarray] | None = None
+
+    @property
+    def base(self) -> Any:
+        """The underlying :class:`~hydra_env.env.parallel_env.HydraParallelEnv`."""
+        return self.parallel.env
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        if seed is None and self._obs is None:  # first reset without a seed: draw from Gymnasium's generator
+            seed = int(self.np_random.integers(2**31))
+        obs, infos = self.parallel.reset(seed=seed, options=options)
+        self._obs = self._observe(obs)
+        return self._obs, {"frame": infos[EGO]["frame"], "slots": infos[EGO]["slots"]}
+
+    def step(self, action: Any) -> tuple[dict, float, bool, bool, dict]:
+        if self._obs is None or not self.parallel.agents:
+            raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
+        a = np.asarray(action)
+        integral = a.shape == (self.slots + 1,) and np.issubdtype(a.dtype, np.number) and bool(
+            np.all(np.isfinite(a)) and np.all(a == np.round(a)))
+        if not integral:
+            raise ValueError(f"action must be {self.slots + 1} integers [route per slot..., alignment]; got {action!r}")
+        if np.any(a < 0) or np.any(a > 2):
+            raise ValueError(f"action entries must be in 0..2 (routes 0 DROP 1 LATE 2 INTERMEDIATE, then alignment "
+                             f"0 NONE 1 COALIGN 2 AG_PGO); got {a.tolist()}")
+        actions: dict[str, Any] = {EGO: np.array([int(a[-1]), int(self.smoothing)], dtype=np.int64)}
+        for i in range(self.slots):
+            actions[slot_name(i)] = int(a[i])
+        obs, rewards, _, truncations, infos = self.parallel.step(actions)
+        ego = infos[EGO]
+        info = {"ap": ego.get("ap"), "reward_defined": ego.get("reward_defined"), "routes": ego.get("routes"),
+                "alignment": ego.get("alignment"), "frame": ego.get("frame"), "slots": ego.get("slots")}
+        truncated = bool(truncations[EGO])
+        if not truncated:
+            self._obs = self._observe(obs)
+        return self._obs, float(rewards[EGO]), False, truncated, info
+
+    def _observe(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        state = self.parallel.state_slots
+        by_agent = {a: obs[slot_name(i)] for i, a in enumerate(state.occupants) if a is not None}
+        return self.view.build(obs[EGO], by_agent, state)
+
+    def render(self) -> np.ndarray | None:
+        return self.parallel.render() if self.render_mode is not None else None
+
+    def close(self) -> None:
+        self.parallel.close()

@@ -1,0 +1,194 @@
+"""`FixedSlots`: the env with a constant agent set, for trainers that cannot handle churn.
+
+Agents are ``ego`` and ``slot_0 .. slot_{N-1}``, all present for the whole episode. A slot holds
+one live collaborator at a time (:class:`hydra_env.env.slots.SlotAssigner`: stable over its stay,
+lowest free slot on arrival); its observation is the collaborator's plus ``active`` and ``fresh``
+flags (``MultiBinary(1)`` each). An empty slot observes zeros with ``action_mask = [1, 0, 0]``:
+only DROP; whatever it is sent is ignored (range-checked). Collaborators beyond ``slots`` wait
+unslotted and are routed DROP (listed in ``infos["ego"]["unslotted"]``). Every agent gets the
+team reward; nobody terminates: the episode ends with ``truncations`` True for all.
+
+``numeric_infos=True`` keeps only fixed-shape numbers in the infos, the same keys at reset and at
+every step (ego: ``ap`` = total AP at the reward IoU, ``reward_defined``, ``unslotted`` count;
+slots: ``active``), which is what TorchRL's ``PettingZooWrapper`` can stack into tensors.
+``flat_ego_mask=True`` gives the ego's ``action_mask`` as one ``MultiBinary(5)`` vector over the
+concatenated choices of its ``MultiDiscrete([3, 2])`` action (TorchRL's convention) instead of
+the tuple of per-component masks Gymnasium's ``sample(mask=...)`` takes (PettingZoo's api test).
+For TorchRL use both: ``FixedSlots(env, 4, numeric_infos=True, flat_ego_mask=True)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from hydra_env.env.slots import SlotAssigner, SlotState
+from hydra_env.env.types import Route
+
+__all__ = ["FixedSlots", "slot_name"]
+
+EGO = "ego"
+
+
+def slot_name(i: int) -> str:
+    return f"slot_{i}"
+
+
+def _zeros(space: spaces.Space) -> Any:
+    """An all-zeros sample of ``space`` (nested for Dict/Tuple)."""
+    if isinstance(space, spaces.Dict):
+        return {k: _zeros(s) for k, s in space.spaces.items()}
+    if isinstance(space, spaces.Tuple):
+        return tuple(_zeros(s) for s in space.spaces)
+    if isinstance(space, spaces.Discrete):
+        return int(space.start)
+    return np.zeros(space.shape, dtype=space.dtype)
+
+
+class FixedSlots(ParallelEnv):
+    """Wrap a :class:`~hydra_env.env.parallel_env.HydraParallelEnv` (see the module docstring)."""
+
+    def __init__(self, env: Any, slots: int = 4, numeric_infos: bool = False, flat_ego_mask: bool = False) -> None:
+        self.env = env
+        self.numeric_infos = bool(numeric_infos)
+        self.flat_ego_mask = bool(flat_ego_mask)
+        self.assigner = SlotAssigner(slots)
+        self.slots = slots
+        self.metadata = {**env.metadata, "name": f"{env.metadata.get('name', 'hydra')}_fixed{slots}"}
+        self.render_mode = env.render_mode
+        self.possible_agents = [EGO, *(slot_name(i) for i in range(slots))]
+        self.agents: list[str] = []
+        collab = next(a for a in env.possible_agents if a != EGO)
+        base = env.observation_space(collab)
+        self._slot_obs_space = spaces.Dict({**base.spaces, "active": spaces.MultiBinary(1),
+                                            "fresh": spaces.MultiBinary(1)})
+        self._slot_act_space = env.action_space(collab)
+        ego_space = env.observation_space(EGO)
+        if self.flat_ego_mask:
+            n = int(np.sum(env.action_space(EGO).nvec))
+            ego_space = spaces.Dict({**ego_space.spaces, "action_mask": spaces.MultiBinary(n)})
+        self._ego_obs_space = ego_space
+        self._empty = {**_zeros(base), "action_mask": np.array([1, 0, 0], dtype=np.int8),
+                       "active": np.zeros(1, dtype=np.int8), "fresh": np.zeros(1, dtype=np.int8)}
+
+    # -- spaces -----------------------------------------------------------------------------
+    def observation_space(self, agent: str) -> spaces.Space:
+        if agent == EGO:
+            return self._ego_obs_space
+        self._check_agent(agent)
+        return self._slot_obs_space
+
+    def action_space(self, agent: str) -> spaces.Space:
+        if agent == EGO:
+            return self.env.action_space(EGO)
+        self._check_agent(agent)
+        return self._slot_act_space
+
+    def _check_agent(self, agent: str) -> None:
+        if agent not in self.possible_agents:
+            raise KeyError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+
+    @property
+    def state_slots(self) -> SlotState:
+        """Current occupant, freshness and age of every slot."""
+        return self.assigner.state
+
+    # -- api --------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        obs, infos = self.env.reset(seed=seed, options=options)
+        self.assigner.reset()
+        state = self.assigner.update(self.env.agents)
+        self.agents = list(self.possible_agents)
+        return self._slot_obs(obs, state), self._slot_infos(infos, state, None)
+
+    def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset()")
+        under = self._underlying_actions(actions)  # raises before any change
+        obs, rewards, _, _, infos = self.env.step(under)
+        team = float(rewards.get(EGO, 0.0))
+        done = not self.env.agents
+        state = self.assigner.state if done else self.assigner.update(self.env.agents)
+        out_obs = self._slot_obs(obs, state)
+        out_infos = self._slot_infos(infos, state, infos.get(EGO, {}))
+        rewards_out = dict.fromkeys(self.agents, team)
+        terminations = dict.fromkeys(self.agents, False)
+        truncations = dict.fromkeys(self.agents, done)
+        if done:
+            self.agents = []
+        return out_obs, rewards_out, terminations, truncations, out_infos
+
+    def _underlying_actions(self, actions: Mapping[str, Any]) -> dict[str, Any]:
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions must be a dict {{agent: action}}; got {type(actions).__name__}")
+        unknown = sorted(str(a) for a in actions if a not in self.possible_agents)
+        if unknown:
+            raise ValueError(f"actions for unknown agents {unknown}; agents are {self.possible_agents}")
+        if EGO not in actions:
+            raise ValueError("missing the ego's action [alignment, smoothing]")
+        state = self.assigner.state
+        under: dict[str, Any] = {EGO: actions[EGO]}
+        for i, occupant in enumerate(state.occupants):
+            name = slot_name(i)
+            if name not in actions:
+                if occupant is not None:
+                    raise ValueError(f"missing the action of {name} (holds {occupant})")
+                continue
+            value = actions[name]
+            try:
+                route = int(value)
+                valid = np.ndim(value) == 0 and route == value and 0 <= route < 3
+            except (TypeError, ValueError):
+                valid = False
+            if not valid:
+                raise ValueError(f"{name}: route must be 0 (DROP), 1 (LATE) or 2 (INTERMEDIATE); got {value!r}")
+            if occupant is not None:
+                under[occupant] = route
+        for a in state.overflow:
+            under[a] = int(Route.DROP)
+        return under
+
+    def _slot_obs(self, obs: Mapping[str, Any], state: SlotState) -> dict[str, Any]:
+        ego = obs[EGO]
+        if self.flat_ego_mask:
+            ego = {**ego, "action_mask": np.concatenate([np.asarray(m, dtype=np.int8) for m in ego["action_mask"]])}
+        out: dict[str, Any] = {EGO: ego}
+        for i, occupant in enumerate(state.occupants):
+            if occupant is None:
+                out[slot_name(i)] = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self._empty.items()}
+            else:
+                out[slot_name(i)] = {**obs[occupant], "active": np.ones(1, dtype=np.int8),
+                                     "fresh": np.array([int(state.fresh[i])], dtype=np.int8)}
+        return out
+
+    def _slot_infos(self, infos: Mapping[str, Any], state: SlotState, ego_step: Mapping[str, Any] | None) -> dict:
+        if self.numeric_infos:
+            return self._numeric_infos(state, ego_step)
+        out: dict[str, Any] = {EGO: {**infos.get(EGO, {}), "slots": list(state.occupants),
+                                     "unslotted": list(state.overflow)}}
+        if ego_step is not None:
+            out[EGO].update(ego_step)
+        for i, occupant in enumerate(state.occupants):
+            out[slot_name(i)] = {"agent": occupant, **(infos.get(occupant, {}) if occupant is not None else {})}
+        return out
+
+    def _numeric_infos(self, state: SlotState, ego_step: Mapping[str, Any] | None) -> dict:
+        step = ego_step or {}
+        iou = f"{self.env.config.reward_iou:g}"
+        ap = step.get("ap", {}).get(iou, {}).get("total") if step.get("reward_defined") else None
+        out: dict[str, Any] = {EGO: {"ap": np.float32(ap if ap is not None else 0.0),
+                                     "reward_defined": np.float32(bool(step.get("reward_defined", False))),
+                                     "unslotted": np.float32(len(state.overflow))}}
+        for i, occupant in enumerate(state.occupants):
+            out[slot_name(i)] = {"active": np.float32(occupant is not None)}
+        return out
+
+    def render(self) -> Any:
+        return self.env.render()
+
+    def close(self) -> None:
+        self.env.close()

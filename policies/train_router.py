@@ -1,0 +1,216 @@
+"""Train the learned router: Stable-Baselines3 PPO on ``hydra_env/CentralRouter-v0`` (``churn``).
+
+    python -m policies.train_router                       # the shipped checkpoint (about 25 min)
+    python -m policies.train_router --total-steps 2048 --out /tmp/router --log /tmp/router.csv
+
+Why PPO with ``MultiInputPolicy``: the observation is a ``Dict`` and the action a
+``MultiDiscrete`` (route per slot + alignment), both native to SB3's PPO. ``gamma`` defaults to 0:
+routes do not change later frames (the reward is each frame's AP), so the problem is a contextual
+bandit and discounting future rewards would only add noise. Training runs on a world the
+benchmark never plays (dataset seed 0; the bench uses 4242) and, by default, without the
+``pp-d2-s2`` kind (sensor domain d2), which the benchmark's ``heldout`` setting then tests.
+Logs are CSV (SB3's logger, no tensorboard) plus a tqdm bar; the run stops at ``total_steps`` or
+``max_minutes``, whichever comes first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shlex
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policies.learned_router import DEFAULT_CHECKPOINT, RouterCard, save_checkpoint
+
+__all__ = ["TrainRouterArgs", "evaluate_router", "main", "make_router_env", "train_router"]
+
+
+@dataclass
+class TrainRouterArgs:
+    """Arguments of :func:`train_router` (the defaults reproduce the shipped checkpoint)."""
+
+    preset: str = "churn"  # env preset trained on
+    slots: int = 4  # collaborator slots the router controls
+    held_out: tuple[str, ...] = ("pp-d2-s2",)  # zoo models removed from the churn mix (never seen)
+    pose_noises: tuple[float, ...] = (0.0, 0.4)  # sigma of each parallel env (cycled over n_envs)
+    n_envs: int = 2  # parallel envs (one process each when subproc)
+    subproc: bool = True  # SubprocVecEnv (uses the cores) instead of DummyVecEnv
+    data_seed: int = 0  # world of the training frames (the benchmark plays seed 4242)
+    num_sequences: int = 4
+    num_frames: int = 50
+    smoothing: bool = False  # the ego's smoothing flag (fixed, not learned)
+    total_steps: int = 20_480  # env steps over all envs
+    max_minutes: float = 28.0  # wall-clock cap of the learning loop
+    n_steps: int = 256  # rollout length per env between updates
+    batch_size: int = 128
+    n_epochs: int = 8
+    learning_rate: float = 1e-3
+    gamma: float = 0.0  # contextual bandit: see the module docstring
+    gae_lambda: float = 0.95
+    ent_coef: float = 0.01
+    net_arch: tuple[int, ...] = (64, 64)
+    seed: int = 0
+    threads: int = 1  # torch threads per env process
+    cache_mb: float = 3000.0  # perception cache per env (frames repeat across episodes)
+    out: str = str(DEFAULT_CHECKPOINT)  # checkpoint path stem (.safetensors + .json)
+    log: str | None = None  # CSV folder of SB3's logger (default: <out>-logs)
+    progress: bool = True
+
+
+def _env_config(args: TrainRouterArgs, noise: float) -> Any:
+    from hydra_env.config import ChurnConfig, make_config
+    from hydra_env.data import DatasetConfig
+
+    cfg = make_config(args.preset, noise, cache_mb=args.cache_mb,
+                      dataset=DatasetConfig(seed=args.data_seed, num_sequences=args.num_sequences,
+                                            num_frames=args.num_frames, domains=("d0", "d1", "d2")))
+    if args.held_out:
+        churn = cfg.churn
+        mix = tuple(s for s in churn.mix if s.model not in args.held_out)
+        initial = tuple(s for s in churn.initial if s.model not in args.held_out)
+        if churn.mix and not mix:
+            raise ValueError(f"held_out {args.held_out} removes every kind of the {args.preset!r} mix")
+        cfg = dataclasses.replace(cfg, churn=ChurnConfig(initial=initial, mix=mix, arrival_rate=churn.arrival_rate,
+                                                         mean_lifetime=churn.mean_lifetime,
+                                                         leave_out_of_range=churn.leave_out_of_range,
+                                                         pose_noise=churn.pose_noise))
+    return cfg
+
+
+def make_router_env(args: TrainRouterArgs, rank: int) -> Callable[[], Any]:
+    """Factory of the ``rank``-th training env (a Monitor-wrapped CentralRouterEnv)."""
+
+    def build() -> Any:
+        import torch
+        from stable_baselines3.common.monitor import Monitor
+
+        from hydra_env.env.central import CentralRouterEnv
+
+        torch.set_num_threads(args.threads)
+        noise = args.pose_noises[rank % len(args.pose_noises)]
+        env = CentralRouterEnv(slots=args.slots, smoothing=args.smoothing, config=_env_config(args, noise))
+        return Monitor(env)
+
+    return build
+
+
+class _Progress:
+    """SB3 callback: tqdm bar with the recent mean reward; stops at the wall-clock cap."""
+
+    def __new__(cls, total: int, max_minutes: float, enabled: bool) -> Any:
+        from stable_baselines3.common.callbacks import BaseCallback
+        from tqdm.auto import tqdm
+
+        class Progress(BaseCallback):
+            def _on_training_start(self) -> None:
+                self.bar = tqdm(total=total, desc="router PPO", unit="step", disable=not enabled)
+                self.t0 = time.time()
+                self.rewards: list[float] = []
+
+            def _on_step(self) -> bool:
+                self.bar.update(self.training_env.num_envs)
+                self.rewards.extend(float(r) for r in self.locals["rewards"])
+                if len(self.rewards) >= 256:
+                    self.bar.set_postfix(reward=f"{np.mean(self.rewards[-256:]):.3f}")
+                    self.rewards = self.rewards[-256:]
+                return time.time() - self.t0 < 60.0 * max_minutes
+
+            def _on_training_end(self) -> None:
+                self.bar.close()
+
+        return Progress()
+
+
+def train_router(args: TrainRouterArgs) -> tuple[Any, dict[str, Any]]:
+    """Train with PPO; returns the SB3 model and a summary (steps, minutes, final mean reward)."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    factories = [make_router_env(args, i) for i in range(args.n_envs)]
+    vec = SubprocVecEnv(factories, start_method="spawn") if args.subproc and args.n_envs > 1 else DummyVecEnv(factories)
+    vec.seed(args.seed)
+    model = PPO("MultiInputPolicy", vec, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
+                learning_rate=args.learning_rate, gamma=args.gamma, gae_lambda=args.gae_lambda,
+                ent_coef=args.ent_coef, seed=args.seed, device="cpu", verbose=0,
+                policy_kwargs={"net_arch": list(args.net_arch), "activation_fn": torch.nn.Tanh})
+    log_dir = args.log if args.log is not None else f"{args.out}-logs"
+    model.set_logger(configure(log_dir, ["csv"]))
+    t0 = time.time()
+    progress = _Progress(args.total_steps, args.max_minutes, args.progress)
+    model.learn(total_timesteps=args.total_steps, callback=progress)
+    minutes = (time.time() - t0) / 60.0
+    recent = [ep["r"] / max(ep["l"], 1) for ep in model.ep_info_buffer]
+    vec.close()
+    summary = {"steps": int(model.num_timesteps), "minutes": round(minutes, 2),
+               "mean_step_reward_last_episodes": round(float(np.mean(recent)), 4) if recent else None,
+               "log_dir": log_dir}
+    return model, summary
+
+
+def evaluate_router(choose: Callable[[dict[str, np.ndarray]], np.ndarray], env: Any, episodes: int,
+                    seed: int) -> float:
+    """Mean per-step reward of ``choose(obs) -> action`` over ``episodes`` episodes of ``env``
+    (a CentralRouterEnv), reset with seeds ``seed, seed + 1, ...``."""
+    rewards = []
+    for e in range(episodes):
+        obs, _ = env.reset(seed=seed + e)
+        done = False
+        while not done:
+            obs, r, terminated, truncated, _ = env.step(choose(obs))
+            rewards.append(r)
+            done = terminated or truncated
+    return float(np.mean(rewards))
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    for f in dataclasses.fields(TrainRouterArgs):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        if isinstance(default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
+        elif isinstance(default, tuple):
+            kind = type(default[0]) if default else str
+            p.add_argument(flag, type=kind, nargs="*", default=default)
+        elif f.name == "log":
+            p.add_argument(flag, default=default)
+        else:
+            p.add_argument(flag, type=type(default), default=default)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ns = _parser().parse_args(argv)
+    args = TrainRouterArgs(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(ns).items()})
+    model, summary = train_router(args)
+    command = "python -m policies.train_router" + ("" if not argv else " " + shlex.join(argv))
+    card = RouterCard(args.slots, tuple(args.net_arch), args.smoothing, _features()[0], _features()[1],
+                      {"command": command, **{k: (list(v) if isinstance(v, tuple) else v)
+                                              for k, v in dataclasses.asdict(args).items()}}, summary)
+    weights, meta = save_checkpoint(model.policy, card, args.out)
+    print(f"router: {summary['steps']} steps in {summary['minutes']:.1f} min, recent mean step reward "
+          f"{summary['mean_step_reward_last_episodes']}; saved {weights} ({weights.stat().st_size / 1024:.0f} kB) "
+          f"and {meta}")
+    return 0
+
+
+def _features() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    from hydra_env.env.router_features import EGO_FEATURES, SLOT_FEATURES
+
+    return SLOT_FEATURES, EGO_FEATURES
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
