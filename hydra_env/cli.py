@@ -381,7 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "paper-format tables and writes results.json, results.csv, report.md and plots to --out. "
                     "Experiments: " + "; ".join(f"{k}: {e.description}" for k, e in EXPERIMENTS.items()))
     bench.add_argument("--experiment", choices=sorted(EXPERIMENTS), default="main", help="experiment (default main)")
-    bench.add_argument("--preset", type=_csv(str), default=None, help="comma-separated presets (arch,latent,churn)")
+    bench.add_argument("--preset", type=_csv(str), default=None, help="comma-separated presets (arch, latent, churn; heldout, scalability)")
     bench.add_argument("--policies", nargs="+", default=None,
                        help="policy names (no_fusion late intermediate metadata coalign hydra ...), NAME(k=v) or "
                             "module:Class(k=v)")

@@ -6,7 +6,10 @@
   = every agent LATE, the safe choice without a classifier);
 * ``scalability``: HyDRA and late fusion with 1..8 H_P collaborators: AP and per-step time;
 * ``threshold``: HyDRA over a sweep of ``tau`` (and ``sigma``): AP and routing accuracy;
-* ``churn``: every policy on the ``churn`` preset.
+* ``churn``: every policy on the ``churn`` preset;
+* ``router``: the learned (PPO) router beside HyDRA and the baselines on ``latent``, ``arch``,
+  ``churn`` and ``heldout`` (E_P + H_P + two X_P of sensor domain d2, the kind the shipped router
+  never saw in training).
 
 Domain-score statistics and CoAlign vs AG-PGO iteration counts come out of ``main``'s HyDRA runs.
 """
@@ -51,7 +54,13 @@ EXPERIMENTS: dict[str, Experiment] = {
                             + tuple(f"hydra(sigma={s}, alignment=0)" for s in (0.02, 0.05, 0.2, 0.5)),
                             (0.0,), 2, 15, "HyDRA over tau and sigma: AP and routing accuracy"),
     "churn": Experiment("churn", ("churn",), MAIN_POLICIES, (0.0, 0.4), 3, 30, "agents arriving and leaving"),
+    "router": Experiment("router", ("latent", "arch", "churn", "heldout"),
+                         ("no_fusion", "late", "intermediate", "coalign", "hydra", "learned"), (0.0, 0.4), 3, 20,
+                         "learned router vs HyDRA and baselines, incl. a setting held out of its training"),
 }
+
+HELDOUT_KINDS = ("pp-d0-s0", "pp-d2-s2", "pp-d2-s2")
+"""The ``heldout`` setting's collaborators: H_P plus two X_P of domain d2 (left out of router training)."""
 
 
 def build_jobs(presets: Sequence[str], policies: Sequence[str], noises: Sequence[float], seeds: int,
@@ -64,9 +73,19 @@ def build_jobs(presets: Sequence[str], policies: Sequence[str], noises: Sequence
             for seed in range(seeds):
                 if preset == "scalability":
                     jobs.extend(_scalability_jobs(noise, seed, frames, specs, max_collaborators))
+                elif preset == "heldout":
+                    jobs.append(_heldout_job(noise, seed, frames, specs))
                 else:
                     jobs.append(Job(preset, float(noise), seed, frames, specs))
     return jobs
+
+
+def _heldout_job(noise: float, seed: int, frames: int, specs: tuple[PolicySpec, ...]) -> Job:
+    from hydra_env.config import AgentSpec, ChurnConfig, PoseNoise
+
+    churn = ChurnConfig(initial=tuple(AgentSpec(m) for m in HELDOUT_KINDS), leave_out_of_range=False,
+                        pose_noise=PoseNoise.sigma(noise))
+    return Job("latent", float(noise), seed, frames, specs, overrides=(("churn", churn),), tag="heldout d2")
 
 
 def _scalability_jobs(noise: float, seed: int, frames: int, specs: tuple[PolicySpec, ...], k_max: int) -> list[Job]:

@@ -27,8 +27,10 @@ POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
     "hydra_noalign": ("policies.hydra:HyDRA", {"alignment": 0}),
     "hydra_smooth": ("policies.hydra:HyDRA", {"smoothing": True}),
     "late_agpgo": ("baselines.simple:LateFusion", {"alignment": 2}),
+    "learned": ("policies.learned_router:LearnedRouter", {}),
 }
-"""Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells."""
+"""Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells;
+``learned`` is the shipped PPO router (``policies/weights/router-churn``)."""
 
 _SPEC = re.compile(r"^(?P<target>[\w.:]+?)(?:\((?P<args>.*)\))?$")
 
