@@ -47,7 +47,8 @@ def tune_malloc(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
-    _tuned = bool(mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold))) and bool(mallopt(_M_TRIM_THRESHOLD, int(trim_threshold)))
+    ok_mmap = bool(mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold)))
+    _tuned = ok_mmap and bool(mallopt(_M_TRIM_THRESHOLD, int(trim_threshold)))
     return _tuned
 
 

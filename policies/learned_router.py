@@ -84,7 +84,8 @@ def load_checkpoint(path: str | Path = DEFAULT_CHECKPOINT) -> tuple[Any, RouterC
     weights, meta = _paths(path)
     for f in (weights, meta):
         if not f.is_file():
-            raise FileNotFoundError(f"router checkpoint file {f} not found (train one: python -m policies.train_router)")
+            raise FileNotFoundError(f"router checkpoint file {f} not found "
+                                    "(train one: python -m policies.train_router)")
     raw = json.loads(meta.read_text())
     card = RouterCard(int(raw["slots"]), tuple(int(n) for n in raw["net_arch"]), bool(raw["smoothing"]),
                       tuple(raw["slot_features"]), tuple(raw["ego_features"]), raw.get("training", {}),

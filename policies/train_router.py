@@ -21,8 +21,7 @@ import shlex
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -130,11 +129,10 @@ class _Progress:
 
 def train_router(args: TrainRouterArgs) -> tuple[Any, dict[str, Any]]:
     """Train with PPO; returns the SB3 model and a summary (steps, minutes, final mean reward)."""
+    import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
-
-    import torch
 
     torch.set_num_threads(args.threads)
     factories = [make_router_env(args, i) for i in range(args.n_envs)]

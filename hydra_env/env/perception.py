@@ -18,12 +18,12 @@ import numpy as np
 import torch
 
 from hydra_env.data.frame import Frame, FrameSource, count_hits
+from hydra_env.env.types import Message
 from hydra_env.perception import zoo
 from hydra_env.perception.adapt import adapt_to
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.grid import base_frame_points, crop_to_range
 from hydra_env.perception.types import Detections, ModelInfo
-from hydra_env.env.types import Message
 
 __all__ = ["CacheStats", "LRUCache", "Perception"]
 

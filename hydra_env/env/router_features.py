@@ -23,7 +23,8 @@ from hydra_env.env.slots import SlotState
 from hydra_env.geometry.iou import bev_iou
 from hydra_env.perception.types import ARCHITECTURES
 
-__all__ = ["AGE_SCALE", "EGO_FEATURES", "MATCH_IOU", "SLOT_FEATURES", "RouterObservation", "ego_features", "slot_features"]
+__all__ = ["AGE_SCALE", "EGO_FEATURES", "MATCH_IOU", "SLOT_FEATURES", "RouterObservation", "ego_features",
+           "slot_features"]
 
 SLOT_FEATURES: tuple[str, ...] = (
     "active", "fresh", "age", "own_count", "local_count", "own_mean_score", "local_mean_score",
