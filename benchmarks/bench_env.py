@@ -6,7 +6,8 @@ with hydra-env installed (or ``PYTHONPATH=.``).
 Plays one episode of ``--frames`` frames with every collaborator routed INTERMEDIATE (the most
 expensive plan), first with an empty perception cache (cold: LiDAR, every agent's encode/decode and
 the ego's local decodings are computed) and then ``--repeats`` times again with the same seed
-(warm: those come from the cache; only the action-dependent fusion, late fusion and scoring run).
+(warm: those come from the cache, the stage-1 cache is cleared; only the action-dependent fusion,
+late fusion and scoring run), and once more as an exact replay (stage-1 fusion cached as well).
 Prints steps/s (median over warm episodes), the share of warm-step time spent outside the neural
 networks (everything but the fusion net's forward: NMS/decoding, late fusion, ground truth, AP,
 observation packing, bookkeeping) and the cache's size in entries and MB.
@@ -70,10 +71,13 @@ def main() -> None:
     cold_s, steps = play(env, args.seed)
     warm, shares = [], []
     for _ in range(args.repeats):
+        env.perception.stage1_cache.clear()  # warm = perception cached; fusion (action-dependent) recomputed
         nn_time[0] = 0.0
         dt, n = play(env, args.seed)
         warm.append(n / dt)
         shares.append(1.0 - nn_time[0] / dt)
+    dt, n = play(env, args.seed)  # an exact replay: same routes and poses, stage 1 from its cache too
+    replay = n / dt
     stats = env.perception.cache.stats
     result = {
         "preset": args.preset, "frames": steps, "threads": args.threads,
@@ -81,6 +85,7 @@ def main() -> None:
         "cold_steps_per_s": round(steps / cold_s, 2),
         "warm_steps_per_s_median": round(statistics.median(warm), 2),
         "warm_outside_nn_share_median": round(statistics.median(shares), 3),
+        "exact_replay_steps_per_s": round(replay, 2),
         "cache_entries": stats.entries, "cache_mb": round(stats.nbytes / 2**20, 1),
         "cache_mb_per_frame": round(stats.nbytes / 2**20 / steps, 2),
         "load_average": os.getloadavg()[0],
@@ -93,6 +98,8 @@ def main() -> None:
     print(f"  cold cache : {result['cold_steps_per_s']:6.2f} steps/s   (target >= 3)")
     print(f"  warm cache : {result['warm_steps_per_s_median']:6.2f} steps/s   (target >= 15; median of {args.repeats})")
     print(f"  warm time outside the neural networks: {100 * result['warm_outside_nn_share_median']:.1f} % (goal < 30 %)")
+    print(f"  exact replay (stage-1 fusion cached too, as when a router trains on clean frames): "
+          f"{result['exact_replay_steps_per_s']:.2f} steps/s")
     print(f"  cache: {stats.entries} entries, {result['cache_mb']} MB ({result['cache_mb_per_frame']} MB per frame)")
 
 
