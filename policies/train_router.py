@@ -22,6 +22,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -152,8 +153,17 @@ def train_router(args: TrainRouterArgs) -> tuple[Any, dict[str, Any]]:
     vec.close()
     summary = {"steps": int(model.num_timesteps), "minutes": round(minutes, 2),
                "mean_step_reward_last_episodes": round(float(np.mean(recent)), 4) if recent else None,
-               "log_dir": log_dir}
+               "log_dir": _portable(log_dir)}
     return model, summary
+
+
+def _portable(path: str) -> str:
+    """``path`` relative to the working directory when it lies below it (cards are committed)."""
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
 
 
 def evaluate_router(choose: Callable[[dict[str, np.ndarray]], np.ndarray], env: Any, episodes: int,

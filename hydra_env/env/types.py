@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-import numpy as np
 import torch
 
 from hydra_env.perception.types import Detections, ModelInfo
