@@ -43,6 +43,12 @@ class RouterCard:
     training: dict[str, Any]
     results: dict[str, Any]
 
+    @classmethod
+    def new(cls, slots: int, net_arch: tuple[int, ...], smoothing: bool, training: dict[str, Any],
+            results: dict[str, Any]) -> RouterCard:
+        """The card of a router trained now, on this hydra_env's feature set."""
+        return cls(slots, tuple(net_arch), smoothing, SLOT_FEATURES, EGO_FEATURES, training, results)
+
     def to_json(self) -> dict[str, Any]:
         return {"slots": self.slots, "net_arch": list(self.net_arch), "smoothing": self.smoothing,
                 "slot_features": list(self.slot_features), "ego_features": list(self.ego_features),

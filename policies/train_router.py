@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from tqdm.auto import tqdm
 
 from policies.learned_router import DEFAULT_CHECKPOINT, RouterCard, save_checkpoint
 
@@ -101,31 +103,28 @@ def make_router_env(args: TrainRouterArgs, rank: int) -> Callable[[], Any]:
     return build
 
 
-class _Progress:
+class _Progress(BaseCallback):
     """SB3 callback: tqdm bar with the recent mean reward; stops at the wall-clock cap."""
 
-    def __new__(cls, total: int, max_minutes: float, enabled: bool) -> Any:
-        from stable_baselines3.common.callbacks import BaseCallback
-        from tqdm.auto import tqdm
+    def __init__(self, total: int, max_minutes: float, enabled: bool) -> None:
+        super().__init__()
+        self.total, self.max_minutes, self.enabled = total, max_minutes, enabled
 
-        class Progress(BaseCallback):
-            def _on_training_start(self) -> None:
-                self.bar = tqdm(total=total, desc="router PPO", unit="step", disable=not enabled)
-                self.t0 = time.time()
-                self.rewards: list[float] = []
+    def _on_training_start(self) -> None:
+        self.bar = tqdm(total=self.total, desc="router PPO", unit="step", disable=not self.enabled)
+        self.t0 = time.time()
+        self.rewards: list[float] = []
 
-            def _on_step(self) -> bool:
-                self.bar.update(self.training_env.num_envs)
-                self.rewards.extend(float(r) for r in self.locals["rewards"])
-                if len(self.rewards) >= 256:
-                    self.bar.set_postfix(reward=f"{np.mean(self.rewards[-256:]):.3f}")
-                    self.rewards = self.rewards[-256:]
-                return time.time() - self.t0 < 60.0 * max_minutes
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        self.rewards.extend(float(r) for r in self.locals["rewards"])
+        if len(self.rewards) >= 256:
+            self.bar.set_postfix(reward=f"{np.mean(self.rewards[-256:]):.3f}")
+            self.rewards = self.rewards[-256:]
+        return time.time() - self.t0 < 60.0 * self.max_minutes
 
-            def _on_training_end(self) -> None:
-                self.bar.close()
-
-        return Progress()
+    def _on_training_end(self) -> None:
+        self.bar.close()
 
 
 def train_router(args: TrainRouterArgs) -> tuple[Any, dict[str, Any]]:
@@ -204,20 +203,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = TrainRouterArgs(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(ns).items()})
     model, summary = train_router(args)
     command = "python -m policies.train_router" + ("" if not argv else " " + shlex.join(argv))
-    card = RouterCard(args.slots, tuple(args.net_arch), args.smoothing, _features()[0], _features()[1],
-                      {"command": command, **{k: (list(v) if isinstance(v, tuple) else v)
-                                              for k, v in dataclasses.asdict(args).items()}}, summary)
+    fields = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(args).items()}
+    card = RouterCard.new(args.slots, tuple(args.net_arch), args.smoothing, {"command": command, **fields}, summary)
     weights, meta = save_checkpoint(model.policy, card, args.out)
     print(f"router: {summary['steps']} steps in {summary['minutes']:.1f} min, recent mean step reward "
           f"{summary['mean_step_reward_last_episodes']}; saved {weights} ({weights.stat().st_size / 1024:.0f} kB) "
           f"and {meta}")
     return 0
-
-
-def _features() -> tuple[tuple[str, ...], tuple[str, ...]]:
-    from hydra_env.env.router_features import EGO_FEATURES, SLOT_FEATURES
-
-    return SLOT_FEATURES, EGO_FEATURES
 
 
 if __name__ == "__main__":

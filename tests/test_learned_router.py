@@ -24,9 +24,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     out = tmp_path_factory.mktemp("router")
     args = TrainRouterArgs(**TINY_ARGS, total_steps=1024, log=str(out / "logs"), out=str(out / "router"))
     model, summary = train_router(args)
-    from policies.train_router import _features
-
-    card = RouterCard(args.slots, tuple(args.net_arch), False, *_features(), {"command": "test"}, summary)
+    card = RouterCard.new(args.slots, tuple(args.net_arch), False, {"command": "test"}, summary)
     save_checkpoint(model.policy, card, args.out)
     return model, summary, args
 

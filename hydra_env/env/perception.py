@@ -199,20 +199,18 @@ class Perception:
         ``poses`` ``(M, 3)`` (ego frame). Cached on the exact pose values: a frame replayed with the
         same routes and poses (clean or fixed-bias noise, as when training a router) is fused once."""
         poses = np.ascontiguousarray(poses, dtype=np.float64)
-
-        def compute() -> Detections:
-            ego_f = self.message(sequence, index, 0, self.ego_info.name, domain).features
-            maps = [self.adapted(sequence, index, e, m, d) for e, m, d in members]
-            return self.collaborative.fuse(ego_f, maps, poses, self.score_threshold)
-
         key = ("stage1", sequence, index, domain, tuple(members), poses.tobytes())
-        return self.stage1_cache.get(key, compute)
+        return self.stage1_cache.get(key, lambda: self._fuse(sequence, index, domain, members, poses))
 
     @torch.no_grad()
     def ego_alone(self, sequence: int, index: int, domain: str) -> Detections:
         """Stage 1 with no intermediate collaborator: the ego's map through its fused path."""
-        def compute() -> Detections:
-            f = self.message(sequence, index, 0, self.ego_info.name, domain).features
-            return self.collaborative.fuse(f, [], np.zeros((0, 3)), self.score_threshold)
+        return self.cache.get(("ego_alone", sequence, index, domain),
+                              lambda: self._fuse(sequence, index, domain, (), np.zeros((0, 3))))
 
-        return self.cache.get(("ego_alone", sequence, index, domain), compute)
+    def _fuse(self, sequence: int, index: int, domain: str, members: Sequence[tuple[int, str, str]],
+              poses: np.ndarray) -> Detections:
+        """The ego's collaborative path over its own map and ``members``' adapted maps at ``poses``."""
+        ego_f = self.message(sequence, index, 0, self.ego_info.name, domain).features
+        maps = [self.adapted(sequence, index, e, m, d) for e, m, d in members]
+        return self.collaborative.fuse(ego_f, maps, poses, self.score_threshold)
