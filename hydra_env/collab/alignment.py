@@ -17,7 +17,9 @@ is a collaborator's pose ``(x, y, yaw)`` in the ego frame.
   poses are variable. Per agent, its boxes projected with its current pose are matched one-to-one to
   anchors of the same class (Hungarian on centre distance, gated by ``match_distance`` and, for
   classes with a meaningful heading, ``match_yaw``); information ``c_aux^gamma c_anchor^beta I``.
-  Agents with fewer than ``min_matches`` matches keep their reported pose.
+  Agents with fewer than ``min_matches`` matches keep their reported pose. With ``prior_std`` (an
+  extension beyond the paper, see Decisions) each LATE agent's pose also gets a unary prior on its
+  reported pose; without it (``None``) this is the paper's AG-PGO, unchanged.
 
 Decisions
 ---------
@@ -42,7 +44,32 @@ Decisions
   has a direction bin).
 * **Covariance** of a corrected agent is the solver's marginal covariance times its a-posteriori
   variance factor (``chi2 / dof``), since identity / score information is not calibrated in metres;
-  agents not corrected get ``UNCORRECTED_VARIANCE * I``.
+  agents not corrected get ``UNCORRECTED_VARIANCE * I``. With a prior the graph is in metres (next
+  item) and the covariance is the solver's marginal covariance itself; it already holds the report,
+  so a filter that also updates with the report (the env's smoothing) counts the report twice.
+* **Prior on the reported pose (extension beyond the paper; ``ag_pgo(..., prior_std=...)``).** The
+  paper's AG-PGO trusts any ``min_matches`` anchors completely, so at pose noise 0 it moves exact
+  poses (about 0.09 m / 0.23 deg rms in the ``latent`` preset, about -0.03 AP@0.5). With ``prior_std``
+  each solve adds, per LATE agent, the unary factor ``r = x_i (-) reported_i`` with information
+  ``diag(1 / s^2)``, ``s = max(prior_std, floor)``, and the edges are put in metres:
+  ``Omega_ik = c_aux^gamma c_anchor^beta I / anchor_std^2`` (the Cauchy delta divided by
+  ``anchor_std`` too, so the robust weights are the paper's). ``anchor_std = 0.12`` m per unit
+  weight was calibrated on worlds 8101-8103 (neither the bench's, a training, validation nor
+  evaluation seed) at pose noise 0: ``mean(err^2 / H^-1)`` of the paper's solutions gave 0.14 m (x),
+  0.11 m (y) and 0.12 (yaw), where the a-posteriori variance factor claims about 0.10. A typical
+  LATE agent there (10.6 matches, mean weight 0.36) then has anchor evidence of about 0.06 m per
+  axis and 0.2 deg. Consequences: few or weak matches carry little information and leave an exact
+  report where it is; a 0.4 m / 0.4 deg report (prior 0.4 m / 0.4 deg) is still pulled to the
+  anchors; a consistent shift ``b`` of all anchors moves a report by ``b * I_e / (I_e + 1 / s^2)``
+  (``I_e`` the anchors' information). The floors (``prior_min_pos_std`` 0.02 m,
+  ``prior_min_yaw_std`` 0.05 deg) keep the prior finite, so a report that claims exactness but is
+  wrong can still be corrected by evidence of comparable precision (at the typical weight 0.36,
+  about 100 matches correct half a position error, and about 30 boxes 40 m away half a yaw error);
+  they trade that against bias: with a 0.05 m position floor, 10 such matches of a 0.3 m shifted
+  anchor set move an exact pose 0.12 m, with 0.02 m 0.03 m. On worlds 8101-8103 (``latent``, H_P
+  INTERMEDIATE, X_P LATE) AP@0.5 / 0.7 at sigma 0: no alignment 0.708 / 0.372, paper 0.673 / 0.351,
+  prior 0.708 / 0.372; at sigma 0.4: 0.459 / 0.161, 0.607 / 0.297, 0.619 / 0.299 (floors 0.02 m or
+  0.05 m and 0.02 or 0.05 deg change these by at most 0.002).
 """
 
 from __future__ import annotations
@@ -50,7 +77,8 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -127,10 +155,15 @@ class AGPGOConfig:
     yaw_free_labels: tuple[int, ...] = (1,)
     solver: PoseGraphConfig = field(
         default_factory=lambda: PoseGraphConfig(max_iterations=50, kernel="cauchy", kernel_delta=0.5))
+    # Used only with a prior (ag_pgo's prior_std; an extension beyond the paper):
+    anchor_std: float = 0.12  # m (rad on the yaw row) of a unit-weight edge's residual: the edges' metric scale
+    prior_min_pos_std: float = 0.02  # m, floor of a prior's x and y std
+    prior_min_yaw_std: float = math.radians(0.05)  # rad, floor of a prior's yaw std
 
     def __post_init__(self) -> None:
         c = "AGPGOConfig"
-        for name in ("match_distance", "rematch_distance", "match_yaw"):
+        for name in ("match_distance", "rematch_distance", "match_yaw", "anchor_std", "prior_min_pos_std",
+                     "prior_min_yaw_std"):
             v = getattr(self, name)
             _check(_number(v, 0.0, strict=True), c, name, v, "a finite number > 0")
         _check(isinstance(self.rounds, int) and self.rounds >= 1, c, "rounds", self.rounds, "an int >= 1")
@@ -168,13 +201,27 @@ class AlignmentResult:
 # ---------------------------------------------------------------------------------------------
 
 
+class _Prior(NamedTuple):
+    """Unary priors of the LATE agents, one row per agent: mean (the reported pose) and information."""
+
+    poses: np.ndarray  # (n, 3)
+    information: np.ndarray  # (n, 3, 3) diag(1 / s^2), metric
+
+
 def ag_pgo(anchors: Detections, late: Sequence[tuple[Detections, np.ndarray]],
-           config: AGPGOConfig | None = None) -> AlignmentResult:
-    """Correct the LATE agents' ``(detections, reported pose)`` against fixed ego-frame ``anchors`` (stage 1)."""
+           config: AGPGOConfig | None = None, prior_std: np.ndarray | None = None) -> AlignmentResult:
+    """Correct the LATE agents' ``(detections, reported pose)`` against fixed ego-frame ``anchors`` (stage 1).
+
+    ``prior_std`` (extension beyond the paper): ``(n, 3)`` std ``(x m, y m, yaw rad)`` of each agent's
+    reported pose, its nominal localisation accuracy; every solve then holds the pose to its report
+    with a unary prior of that strength (floored by the config) against edges in metres. ``None``
+    (default) is the paper's AG-PGO.
+    """
     t0 = time.perf_counter()
     cfg = config if config is not None else AGPGOConfig()
     reported, usable, notes = _reported(late)
     n = len(late)
+    prior = None if prior_std is None else _Prior(reported, _prior_information(prior_std, n, cfg))
     poses = reported.copy()
     cov = np.tile(np.eye(3) * UNCORRECTED_VARIANCE, (n, 1, 1))
     corrected = np.zeros(n, dtype=bool)
@@ -201,14 +248,15 @@ def ag_pgo(anchors: Detections, late: Sequence[tuple[Detections, np.ndarray]],
                 n_matches[i] = len(ia)
         if not edges:
             break
-        for res, members in _solve_anchored(edges, dets, poses, anchors, cfg):
+        for res, members in _solve_anchored(edges, dets, poses, anchors, cfg, prior):
             iterations += res.iterations
             if res.degenerate:
                 for j in members:
                     if not corrected[edges[j][0]]:
                         notes[edges[j][0]] = f"degenerate: {res.reason}"
                 continue
-            scale = res.variance_factor if res.variance_factor is not None else 1.0
+            metric = prior is not None or res.variance_factor is None  # with a prior H^-1 is in metres
+            scale = 1.0 if metric else res.variance_factor
             for slot, j in enumerate(members):
                 i, ia, ik = edges[j]
                 poses[i] = res.agent_poses[slot]
@@ -222,18 +270,32 @@ def ag_pgo(anchors: Detections, late: Sequence[tuple[Detections, np.ndarray]],
     return _finish(t0, poses, cov, corrected, n_matches, notes, iterations, n_landmarks, n_edges, False, "")
 
 
+def _prior_information(prior_std: np.ndarray, n: int, cfg: AGPGOConfig) -> np.ndarray:
+    """``(n, 3, 3)`` ``diag(1 / s^2)`` with ``s = max(prior_std, floor)`` per agent (the floor keeps it finite)."""
+    std = np.asarray(prior_std, dtype=np.float64)
+    if std.shape != (n, 3) or not np.all(np.isfinite(std)) or np.any(std < 0):
+        raise ValueError(f"ag_pgo: prior_std must be a finite (n, 3) array >= 0 of (x m, y m, yaw rad) stds, one row "
+                         f"per late agent (n={n}); got {prior_std!r}")
+    floor = np.array([cfg.prior_min_pos_std, cfg.prior_min_pos_std, cfg.prior_min_yaw_std])
+    info = np.zeros((n, 3, 3))
+    info[:, [0, 1, 2], [0, 1, 2]] = 1.0 / np.maximum(std, floor) ** 2
+    return info
+
+
 def _solve_anchored(edges: list[tuple[int, np.ndarray, np.ndarray]], dets: list[Detections], poses: np.ndarray,
-                    anchors: Detections, cfg: AGPGOConfig) -> list[tuple[PoseGraphResult, list[int]]]:
+                    anchors: Detections, cfg: AGPGOConfig,
+                    prior: _Prior | None) -> list[tuple[PoseGraphResult, list[int]]]:
     """One joint solve of all matched agents; per-agent solves instead if the joint graph is degenerate."""
     everyone = list(range(len(edges)))
-    joint = _solve_group(everyone, edges, dets, poses, anchors, cfg)
+    joint = _solve_group(everyone, edges, dets, poses, anchors, cfg, prior)
     if not joint.degenerate or len(edges) == 1:
         return [(joint, everyone)]
-    return [(_solve_group([j], edges, dets, poses, anchors, cfg), [j]) for j in everyone]
+    return [(_solve_group([j], edges, dets, poses, anchors, cfg, prior), [j]) for j in everyone]
 
 
 def _solve_group(members: list[int], edges: list[tuple[int, np.ndarray, np.ndarray]], dets: list[Detections],
-                 poses: np.ndarray, anchors: Detections, cfg: AGPGOConfig) -> PoseGraphResult:
+                 poses: np.ndarray, anchors: Detections, cfg: AGPGOConfig, prior: _Prior | None) -> PoseGraphResult:
+    """Solve the members' poses from their current ``poses``; with ``prior``, edges in metres plus the priors."""
     sel = [edges[j] for j in members]
     agent_idx = np.concatenate([np.full(len(ia), slot) for slot, (_, ia, _) in enumerate(sel)])
     anchor_idx = np.concatenate([ik for _, _, ik in sel])
@@ -241,12 +303,20 @@ def _solve_group(members: list[int], edges: list[tuple[int, np.ndarray, np.ndarr
     c_aux = np.concatenate([dets[i].scores[ia] for i, ia, _ in sel])
     labels = np.concatenate([dets[i].labels[ia] for i, ia, _ in sel])
     weight = c_aux ** cfg.gamma * anchors.scores[anchor_idx] ** cfg.beta
+    agents = [i for i, _, _ in sel]
+    information = _information(weight, labels, cfg.yaw_free_labels)
+    solver, priors = cfg.solver, {}
+    if prior is not None:  # edges in metres (robust weights unchanged), one prior per member on its report
+        information = information / cfg.anchor_std ** 2
+        solver = replace(cfg.solver, kernel_delta=cfg.solver.kernel_delta / cfg.anchor_std)
+        priors = {"prior_agent": np.arange(len(sel)), "prior_poses": prior.poses[agents],
+                  "prior_information": prior.information[agents]}
     graph = PoseGraph(
-        agent_poses=poses[[i for i, _, _ in sel]], agent_fixed=np.zeros(len(sel), dtype=bool),
+        agent_poses=poses[agents], agent_fixed=np.zeros(len(sel), dtype=bool),
         landmark_poses=anchors.boxes[:, [0, 1, 6]], landmark_fixed=np.ones(len(anchors), dtype=bool),
         edge_agent=agent_idx, edge_landmark=anchor_idx, measurements=boxes[:, [0, 1, 6]],
-        information=_information(weight, labels, cfg.yaw_free_labels))
-    return solve_pose_graph(graph, cfg.solver)
+        information=information, **priors)
+    return solve_pose_graph(graph, solver)
 
 
 def _match(dets: Detections, pose: np.ndarray, anchors: Detections, gate: float, yaw_gate: float,

@@ -14,6 +14,18 @@ Nodes are SE(2) poses ``(x, y, yaw)`` in one common frame: *agents* ``x_i`` and 
 and analytic Jacobians are computed for all edges at once; the normal equations are dense (graphs
 have tens of nodes) and assembled with one ``bincount``.
 
+Optional *unary prior factors* (an extension beyond the paper; none by default) tie an agent to a
+prior pose ``mu_p`` (e.g. the pose it reported) with information ``Lambda_p`` (e.g.
+``diag(1 / std^2)`` of its nominal localisation accuracy):
+
+    r_p  = x_i (-) mu_p                         (plain difference, yaw wrapped; d r_p / d x_i = I)
+    cost = sum_ik rho(r_ik^T Omega_ik r_ik) + sum_p r_p^T Lambda_p r_p
+
+A prior is never robustified: it encodes the agent's own localisation, not an association that can
+be wrong. It regularises a pose that edges determine; it does not stand in for edges (the
+degeneracy rules below count edges only), but it does make a pose that its edges leave singular
+(e.g. only pedestrian boxes at one point) determined.
+
 Solver
 ------
 * Variables are updated additively in ``(x, y, yaw)`` with yaw wrapped, as g2o's ``VertexSE2``.
@@ -39,16 +51,17 @@ declared degenerate.
 Covariance
 ----------
 ``covariance[i]`` is the marginal covariance of agent ``i``: its ``3x3`` block of ``H^-1`` at the
-solution, ``H = sum J^T w Omega J`` with the final robust weights (for AG-PGO, whose landmarks are
-fixed, this is the inverse of the agent block of ``H``). It is a covariance in metres / radians
-only if ``Omega`` is the inverse observation covariance; with identity or score-based information
-multiply it by ``variance_factor`` (a-posteriori ``chi2 / dof``), as :mod:`hydra_env.collab.alignment` does.
+solution, ``H = sum J^T w Omega J + sum Lambda_p`` with the final robust weights (for AG-PGO, whose
+landmarks are fixed, this is the inverse of the agent block of ``H``). It is a covariance in metres /
+radians only if ``Omega`` (and ``Lambda_p``) are inverse covariances; with identity or score-based
+information multiply it by ``variance_factor`` (a-posteriori ``chi2 / dof``, priors' chi2 and rows
+included), as :mod:`hydra_env.collab.alignment` does without a prior.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -63,6 +76,8 @@ __all__ = [
     "PoseGraphResult",
     "edge_jacobians",
     "edge_residuals",
+    "prior_jacobians",
+    "prior_residuals",
     "robust_weights",
     "solve_pose_graph",
 ]
@@ -118,35 +133,47 @@ class PoseGraph:
     edge_landmark: np.ndarray  # (E,) int index into landmarks
     measurements: np.ndarray  # (E, 3) z_ik = landmark k in agent i's frame
     information: np.ndarray  # (E, 3, 3) symmetric PSD
+    prior_agent: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (P,) agent of each prior
+    prior_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (P, 3) prior means mu_p
+    prior_information: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # (P, 3, 3) symmetric PSD
 
     def __post_init__(self) -> None:
         c = "PoseGraph"
         cast = {
             "agent_poses": np.float64, "agent_fixed": bool, "landmark_poses": np.float64, "landmark_fixed": bool,
             "edge_agent": np.int64, "edge_landmark": np.int64, "measurements": np.float64, "information": np.float64,
+            "prior_agent": np.int64, "prior_poses": np.float64, "prior_information": np.float64,
         }
-        for name in ("edge_agent", "edge_landmark"):
+        for name in ("edge_agent", "edge_landmark", "prior_agent"):
             v = np.asarray(getattr(self, name))
             _check(v.size == 0 or np.issubdtype(v.dtype, np.integer), c, name, v.dtype, "integer indices")
         for name, dtype in cast.items():
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=dtype))
         a, n_lm, e = len(self.agent_poses), len(self.landmark_poses), len(self.edge_agent)
+        n_p = len(self.prior_agent)
         shapes = {
             "agent_poses": (a, 3), "agent_fixed": (a,), "landmark_poses": (n_lm, 3), "landmark_fixed": (n_lm,),
             "edge_agent": (e,), "edge_landmark": (e,), "measurements": (e, 3), "information": (e, 3, 3),
+            "prior_agent": (n_p,), "prior_poses": (n_p, 3), "prior_information": (n_p, 3, 3),
         }
         for name, shape in shapes.items():
             v = getattr(self, name)
             _check(v.shape == shape, c, name, v.shape,
-                   f"of shape {shape} (A={a} agents, L={n_lm} landmarks, E={e} edges)")
+                   f"of shape {shape} (A={a} agents, L={n_lm} landmarks, E={e} edges, P={n_p} priors)")
         _check(bool(np.all((self.edge_agent >= 0) & (self.edge_agent < a))), c, "edge_agent", self.edge_agent,
                f"indices in [0, {a})")
         _check(bool(np.all((self.edge_landmark >= 0) & (self.edge_landmark < n_lm))), c, "edge_landmark",
                self.edge_landmark, f"indices in [0, {n_lm})")
+        _check(bool(np.all((self.prior_agent >= 0) & (self.prior_agent < a))), c, "prior_agent", self.prior_agent,
+               f"indices in [0, {a})")
 
     @property
     def n_edges(self) -> int:
         return int(len(self.edge_agent))
+
+    @property
+    def n_priors(self) -> int:
+        return int(len(self.prior_agent))
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,6 +208,16 @@ def edge_jacobians(graph: PoseGraph, agent_poses: np.ndarray | None = None,
     _, ja, jl = _linearise(graph, _or(agent_poses, graph.agent_poses), _or(landmark_poses, graph.landmark_poses),
                            jacobians=True)
     return ja, jl
+
+
+def prior_residuals(graph: PoseGraph, agent_poses: np.ndarray | None = None) -> np.ndarray:
+    """``(P, 3)`` prior residuals ``x_i - mu_p`` (yaw wrapped) at the given agent poses (default: the graph's)."""
+    return _prior_residuals(graph, _or(agent_poses, graph.agent_poses))
+
+
+def prior_jacobians(graph: PoseGraph) -> np.ndarray:
+    """``(P, 3, 3)`` Jacobians of the prior residuals w.r.t. their agent's pose: the identity (additive update)."""
+    return np.tile(np.eye(3), (graph.n_priors, 1, 1))
 
 
 def robust_weights(chi2: np.ndarray, kernel: Kernel, delta: float) -> tuple[np.ndarray, np.ndarray]:
@@ -281,6 +318,13 @@ def _linearise(graph: PoseGraph, agents: np.ndarray, landmarks: np.ndarray,
     return r, ja, jl
 
 
+def _prior_residuals(graph: PoseGraph, agents: np.ndarray) -> np.ndarray:
+    """``x_i - mu_p`` per prior, yaw wrapped (its Jacobian w.r.t. ``x_i`` is the identity)."""
+    d = agents[graph.prior_agent] - graph.prior_poses
+    d[:, 2] = wrap_angle(d[:, 2])
+    return d
+
+
 class _System:
     """Maps the graph's free coordinates to one vector and assembles dense normal equations."""
 
@@ -292,6 +336,9 @@ class _System:
         da = np.sum(ja * (graph.information @ ja), axis=1)  # diag(J^T Omega J) per edge
         dl = np.sum(jl * (graph.information @ jl), axis=1)
         info_a = np.stack([np.bincount(graph.edge_agent, da[:, d], a) for d in range(3)], axis=1)
+        if graph.n_priors:  # a prior informs its agent's coordinates too (its Jacobian is I)
+            dp = np.diagonal(graph.prior_information, axis1=1, axis2=2)
+            info_a = info_a + np.stack([np.bincount(graph.prior_agent, dp[:, d], a) for d in range(3)], axis=1)
         info_l = np.stack([np.bincount(graph.edge_landmark, dl[:, d], n_lm) for d in range(3)], axis=1)
         free_a = ~graph.agent_fixed[:, None] & (info_a > 0)
         free_l = ~graph.landmark_fixed[:, None] & (info_l > 0)
@@ -313,6 +360,11 @@ class _System:
         m = self.n + 1
         self.flat = (self.edge_cols[:, :, None] * m + self.edge_cols[:, None, :]).ravel()
         self.rows = int(np.count_nonzero(np.diagonal(graph.information, axis1=1, axis2=2)))
+        # prior -> its agent's 3 columns; a prior's informative rows on free coordinates count as observations
+        self.prior_cols = self.col_a[graph.prior_agent]
+        self.prior_flat = (self.prior_cols[:, :, None] * m + self.prior_cols[:, None, :]).ravel()
+        prior_diag = np.diagonal(graph.prior_information, axis1=1, axis2=2)
+        self.rows += int(np.count_nonzero((prior_diag != 0) & (self.prior_cols < self.n)))
 
     def poses(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         agents = self.graph.agent_poses.copy()
@@ -335,10 +387,15 @@ class _System:
         chi2 = _chi2(r, self.graph.information)
         rho, w = robust_weights(chi2, self.cfg.kernel, self.cfg.kernel_delta)
         cost = float(rho.sum())
-        return _Point(x, cost if math.isfinite(cost) else math.inf, chi2, w, r, np.concatenate([ja, jl], axis=2))
+        rp = _prior_residuals(self.graph, agents)
+        chi2p = _chi2(rp, self.graph.prior_information)
+        if self.graph.n_priors:  # quadratic, never robustified
+            cost += float(chi2p.sum())
+        return _Point(x, cost if math.isfinite(cost) else math.inf, chi2, w, r, np.concatenate([ja, jl], axis=2), rp,
+                      chi2p)
 
     def normal(self, p: _Point, unit_weights: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Dense ``H = sum J^T w Omega J`` and ``g = sum J^T w Omega r`` over the free coordinates."""
+        """Dense ``H = sum J^T w Omega J (+ Lambda_p)`` and ``g = sum J^T w Omega r (+ Lambda_p r_p)``."""
         w = np.ones(len(p.r)) if unit_weights else p.w
         wi = self.graph.information * w[:, None, None]
         jtw = np.swapaxes(p.j, 1, 2) @ wi  # (E, 6, 3)
@@ -347,6 +404,11 @@ class _System:
         m = self.n + 1
         h = np.bincount(self.flat, weights=hb.ravel(), minlength=m * m).reshape(m, m)[: self.n, : self.n]
         g = np.bincount(self.edge_cols.ravel(), weights=gb.ravel(), minlength=m)[: self.n]
+        if self.graph.n_priors:  # J = I: H += Lambda_p, g += Lambda_p r_p (no robust weight)
+            lam = self.graph.prior_information
+            h = h + np.bincount(self.prior_flat, weights=lam.ravel(), minlength=m * m).reshape(m, m)[: self.n, : self.n]
+            gp = (lam @ p.rp[:, :, None])[:, :, 0]
+            g = g + np.bincount(self.prior_cols.ravel(), weights=gp.ravel(), minlength=m)[: self.n]
         return h, g
 
 
@@ -359,6 +421,8 @@ class _Point(NamedTuple):
     w: np.ndarray  # (E,) IRLS weights
     r: np.ndarray  # (E, 3)
     j: np.ndarray  # (E, 3, 6) d r / d (agent, landmark)
+    rp: np.ndarray  # (P, 3) prior residuals
+    chi2p: np.ndarray  # (P,) r_p^T Lambda_p r_p
 
 
 def _chi2(r: np.ndarray, info: np.ndarray) -> np.ndarray:
@@ -392,7 +456,7 @@ def _singular(h: np.ndarray, tol: float) -> bool:
 
 
 def _degeneracy(graph: PoseGraph) -> str:
-    for name in ("agent_poses", "landmark_poses", "measurements", "information"):
+    for name in ("agent_poses", "landmark_poses", "measurements", "information", "prior_poses", "prior_information"):
         if not np.all(np.isfinite(getattr(graph, name))):
             return f"non-finite values in {name}"
     if graph.n_edges == 0:
@@ -402,6 +466,9 @@ def _degeneracy(graph: PoseGraph) -> str:
     info = graph.information
     if np.abs(info - np.swapaxes(info, 1, 2)).max() > 1e-9 * (1.0 + np.abs(info).max()):
         return "information matrices not symmetric"
+    lam = graph.prior_information
+    if graph.n_priors and np.abs(lam - np.swapaxes(lam, 1, 2)).max() > 1e-9 * (1.0 + np.abs(lam).max()):
+        return "prior information matrices not symmetric"
     for kind, fixed, idx in (("agent", graph.agent_fixed, graph.edge_agent),
                              ("landmark", graph.landmark_fixed, graph.edge_landmark)):
         lonely = np.flatnonzero(~fixed & (np.bincount(idx, minlength=len(fixed)) == 0))
@@ -426,6 +493,9 @@ def _safe_cost(graph: PoseGraph) -> float:
     with np.errstate(all="ignore"):
         r, _, _ = _linearise(graph, graph.agent_poses, graph.landmark_poses, jacobians=False)
         cost = float(np.einsum("ei,eij,ej->", r, graph.information, r))
+        if graph.n_priors:
+            rp = _prior_residuals(graph, graph.agent_poses)
+            cost += float(np.einsum("pi,pij,pj->", rp, graph.prior_information, rp))
     return cost if math.isfinite(cost) else 0.0
 
 
@@ -446,7 +516,7 @@ def _result(graph: PoseGraph, system: _System, p: _Point, iterations: int, initi
             cov = block[system.col_a[:, :, None], system.col_a[:, None, :]]  # dummy column -> zeros
         dof = system.rows - system.n
         if dof > 0:
-            variance_factor = float(np.sum(p.w * p.chi2) / dof)
+            variance_factor = float((np.sum(p.w * p.chi2) + np.sum(p.chi2p)) / dof)
     return PoseGraphResult(
         agent_poses=agents, landmark_poses=landmarks, iterations=iterations, initial_cost=float(initial_cost),
         final_cost=float(p.cost), converged=converged, stop_reason=stop, degenerate=False, reason="",
