@@ -142,11 +142,18 @@ class EnvConfig:
     (default: all). Ground truth and final detections are kept inside ``eval_range`` (metres,
     half side of a square around the ego); agents join within ``comm_range`` (metres). ``reward_iou``
     is the IoU of the per-step AP reward; ``late_score_threshold`` and ``nms_iou`` are OpenCOOD's
-    late-fusion defaults (0.20, class-agnostic rotated NMS at 0.15). ``max_agents`` sizes the pool of
+    late-fusion defaults (0.20, class-agnostic rotated NMS at 0.15). ``stage2_merge`` is how stage 2
+    merges stage-1 boxes with LATE boxes (at ``nms_iou``): ``"nms"`` (default, the paper's and
+    OpenCOOD's operator), ``"anchor"`` (stage-1 boxes suppress overlapping late boxes whatever the
+    scores), ``"calibrated"`` (each late source's scores quantile-matched to stage 1's, then NMS) or
+    ``"wbf"`` (weighted box fusion); see :mod:`hydra_env.collab.merge`. ``max_agents`` sizes the pool of
     fresh collaborator ids of one episode, ``max_boxes`` the padded box arrays of observations;
     ``observe_features`` adds each message's feature map (adapted to the ego's grid).
     ``cache_entries`` and ``cache_mb`` bound the perception cache (about 20 MB per frame of the
     ``latent`` preset, mostly feature maps); ``zoo_dir`` overrides the model zoo folder.
+    ``agpgo_prior`` (default on; an extension beyond the paper) gives AG-PGO a prior on each LATE
+    agent's reported pose with the agent's nominal accuracy (its ``PoseNoise`` std, floored), so that
+    weak or biased anchors cannot move an exact pose; ``False`` runs the paper's AG-PGO.
     """
 
     dataset: DatasetConfig = field(default_factory=_default_dataset)
@@ -161,12 +168,14 @@ class EnvConfig:
     score_threshold: float = 0.1
     late_score_threshold: float = 0.2
     nms_iou: float = 0.15
+    stage2_merge: str = "nms"
     max_agents: int = 16
     max_boxes: int = 100
     observe_features: bool = False
     cache_entries: int = 4096
     cache_mb: float = 1024.0
     zoo_dir: str | None = None
+    agpgo_prior: bool = True
 
     def __post_init__(self) -> None:
         c = "EnvConfig"
@@ -186,6 +195,10 @@ class EnvConfig:
         for name in ("reward_iou", "nms_iou"):
             v = getattr(self, name)
             _check(isinstance(v, (int, float)) and 0 < v < 1, c, name, v, "in (0, 1)")
+        from hydra_env.collab.merge import MERGE_OPERATORS
+
+        _check(isinstance(self.stage2_merge, str) and self.stage2_merge in MERGE_OPERATORS, c, "stage2_merge",
+               self.stage2_merge, f"one of {list(MERGE_OPERATORS)}")
         for name in ("score_threshold", "late_score_threshold"):
             v = getattr(self, name)
             _check(isinstance(v, (int, float)) and 0 <= v < 1, c, name, v, "in [0, 1)")
@@ -194,6 +207,7 @@ class EnvConfig:
             _check(isinstance(v, int) and not isinstance(v, bool) and v >= lo, c, name, v, f"an int >= {lo}")
         _check(isinstance(self.cache_mb, (int, float)) and math.isfinite(self.cache_mb) and self.cache_mb >= 0,
                c, "cache_mb", self.cache_mb, "a finite number >= 0")
+        _check(isinstance(self.agpgo_prior, bool), c, "agpgo_prior", self.agpgo_prior, "a bool (True or False)")
         domains = {s.domain for s in (*self.churn.initial, *self.churn.mix) if s.domain is not None}
         missing = sorted(domains - set(self.dataset.domains))
         _check(not missing, c, "dataset.domains", self.dataset.domains, f"a superset of the agents' domains {missing}")

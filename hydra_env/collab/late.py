@@ -2,7 +2,9 @@
 
 Per agent a score threshold, boxes mapped with ``T_ego<-agent``, everything stacked with the
 boxes already in the ego frame, then greedy class-agnostic rotated NMS at IoU 0.15; kept boxes are
-not averaged. OpenCOOD's 6 m size filter is not applied (it would delete every truck).
+not averaged. OpenCOOD's 6 m size filter is not applied (it would delete every truck). Other
+merging operators (anchor preference, per-source calibration, weighted box fusion) are in
+:mod:`hydra_env.collab.merge`, chosen by ``merge``.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from hydra_env.geometry.iou import nms_bev
+from hydra_env.collab.merge import merge_detections
 from hydra_env.geometry.transforms import transform_boxes
 from hydra_env.perception.types import Detections
 
@@ -27,17 +29,10 @@ def project_detections(detections: Detections, pose: np.ndarray) -> Detections:
 
 
 def late_fusion(base: Detections, others: Sequence[tuple[Detections, np.ndarray]], score_threshold: float = 0.2,
-                nms_iou: float = 0.15) -> Detections:
+                nms_iou: float = 0.15, merge: str = "nms") -> Detections:
     """``base`` (already in the ego frame, e.g. stage-1 boxes) plus each ``(detections, pose)`` of
-    ``others`` above ``score_threshold`` projected with ``pose``, merged by class-agnostic rotated
-    NMS; returned highest score first."""
-    parts = [base]
-    for dets, pose in others:
-        keep = dets.scores >= score_threshold
-        parts.append(project_detections(dets.select(keep), pose))
-    boxes = np.concatenate([p.boxes for p in parts]).reshape(-1, 7)
-    if len(boxes) == 0:
-        return Detections.empty()
-    merged = Detections(boxes, np.concatenate([p.scores for p in parts]).astype(np.float64),
-                        np.concatenate([p.labels for p in parts]).astype(np.int64))
-    return merged.select(nms_bev(merged.boxes, merged.scores, nms_iou))
+    ``others`` above ``score_threshold`` projected with ``pose``, merged at class-agnostic rotated
+    IoU ``nms_iou`` by ``merge`` (default ``"nms"``: greedy NMS; the others are listed in
+    :data:`hydra_env.collab.merge.MERGE_OPERATORS`); returned highest score first."""
+    sources = [project_detections(dets.select(dets.scores >= score_threshold), pose) for dets, pose in others]
+    return merge_detections(base, sources, merge, nms_iou)

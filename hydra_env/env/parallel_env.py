@@ -10,11 +10,17 @@ reported pose and claimed architecture.
 Actions apply to the frame last observed. A collaborator picks ``0 DROP, 1 LATE, 2 INTERMEDIATE``;
 the ego picks ``[alignment, smoothing]``. The env then runs stage 1 (ego + INTERMEDIATE maps,
 through ``adapt`` when shapes differ, warped with the reported poses, fused by the ego's fusion
-net), stage 2 (LATE boxes projected with their poses, rotated NMS) and scores the final boxes with
-the frame's AP at ``reward_iou``, the same reward for every live agent (0.0 for agents that joined
-this step). ``infos["ego"]`` has the per-class AP table of the step at 0.3/0.5/0.7, the routes and
-timings; ``infos[a]["truth"]`` the privileged kind of each collaborator; ``env.accumulator`` the
-episode's AP. Invalid actions raise ``ValueError`` (naming agent and value) before anything changes.
+net), stage 2 (LATE boxes projected with their poses, merged with stage 1's by rotated NMS or the
+``stage2_merge`` operator of the config) and scores the final boxes with the frame's AP at
+``reward_iou``, the same reward for every live agent (0.0 for agents that joined this step).
+``infos["ego"]`` has the per-class AP table of the step at 0.3/0.5/0.7, the routes and timings;
+``infos[a]["truth"]`` the privileged kind of each collaborator; ``env.accumulator`` the episode's
+AP. Invalid actions raise ``ValueError`` (naming agent and value) before anything changes.
+
+AG-PGO holds each LATE agent's pose to its report with a prior of the agent's nominal localisation
+accuracy (its ``PoseNoise`` std, the same figure the pose smoother uses) when
+``EnvConfig.agpgo_prior`` is on (default): an extension beyond the paper, so that weak or biased
+anchors cannot pull an exact pose away; ``agpgo_prior=False`` runs the paper's AG-PGO.
 """
 
 from __future__ import annotations
@@ -48,6 +54,7 @@ __all__ = ["EGO", "HydraParallelEnv", "StepResult"]
 
 EGO = "ego"
 _CORRECTION_FLOOR = np.diag([1e-4, 1e-4, 1e-6])  # m^2, m^2, rad^2: a solved pose is never treated as exact
+_SMOOTHER_STD_FLOOR = np.array([0.05, 0.05, np.deg2rad(0.05)])  # m, m, rad: floor of a report's std in the filter
 
 
 @dataclass
@@ -272,7 +279,8 @@ class HydraParallelEnv(ParallelEnv):
         timings["stage1"] = (time.perf_counter() - t0) * 1e3
         if alignment == Alignment.AG_PGO and late:  # after stage 1: its boxes anchor the late agents
             t0 = time.perf_counter()
-            res = ag_pgo(stage1, [(self._message(a).detections, reported[a]) for a in late])
+            prior_std = np.array([self._nominal_std(a) for a in late]) if cfg.agpgo_prior else None
+            res = ag_pgo(stage1, [(self._message(a).detections, reported[a]) for a in late], prior_std=prior_std)
             corrections.update({a: (res.poses[i], res.covariance[i]) for i, a in enumerate(late) if res.corrected[i]})
             iterations["ag_pgo"] = res.iterations
             timings["ag_pgo"] = (time.perf_counter() - t0) * 1e3
@@ -283,7 +291,7 @@ class HydraParallelEnv(ParallelEnv):
                 self._pose_for(a, reported[a], None, smoothing)
         t0 = time.perf_counter()
         late_msgs = [(self._message(a).detections, poses[a]) for a in late]
-        final = late_fusion(stage1, late_msgs, cfg.late_score_threshold, cfg.nms_iou)
+        final = late_fusion(stage1, late_msgs, cfg.late_score_threshold, cfg.nms_iou, cfg.stage2_merge)
         final = final.select(in_range(final.boxes, cfg.eval_range))
         timings["stage2"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
@@ -301,10 +309,7 @@ class HydraParallelEnv(ParallelEnv):
         once per frame (with the reported pose and the correction), whatever the flag, so that
         switching smoothing on finds a filter that has tracked the agent all along."""
         ego_pose = self._truth().agent_poses[0]
-        noise = self.churn.live[agent].noise_state.noise  # the nominal accuracy the agent's localisation claims
-        pos_var = max(noise.pos_std, 0.05) ** 2
-        yaw_var = np.deg2rad(max(noise.rot_std, 0.05)) ** 2
-        reported_cov = np.diag([pos_var, pos_var, yaw_var])
+        reported_cov = np.diag(np.maximum(self._nominal_std(agent), _SMOOTHER_STD_FLOOR) ** 2)
         world_reported = se2_compose(ego_pose, reported)
         world_corr = None if correction is None else se2_compose(ego_pose, correction[0])
         corr_cov = None if correction is None else _rotate_cov(correction[1], ego_pose[2]) + _CORRECTION_FLOOR
@@ -319,6 +324,12 @@ class HydraParallelEnv(ParallelEnv):
         if smoothing:
             return se2_relative(ego_pose, smoothed)
         return reported if correction is None else np.asarray(correction[0], dtype=np.float64)
+
+    def _nominal_std(self, agent: str) -> np.ndarray:
+        """``(x m, y m, yaw rad)`` std the agent's localisation claims for its reported pose: its
+        ``PoseNoise`` (what the smoother's report covariance and AG-PGO's prior are built from)."""
+        noise = self.churn.live[agent].noise_state.noise
+        return np.array([noise.pos_std, noise.pos_std, np.deg2rad(noise.rot_std)])
 
     # -- observation ------------------------------------------------------------------------
     def _truth(self):  # noqa: ANN202
