@@ -208,6 +208,21 @@ def _csv(kind):  # noqa: ANN001, ANN202
     return parse
 
 
+def _worlds(text: str) -> int:
+    """``--worlds N``: N >= 1 world seeds, none of them a training, validation or tuning seed."""
+    from hydra_env.bench.runner import world_seeds
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer; got {text!r}") from None
+    try:
+        world_seeds(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return value
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     import shlex
     import time
@@ -223,14 +238,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     policies = args.policies or exp.policies
     noises = args.noise if args.noise is not None else exp.noises
     seeds, frames = args.seeds or exp.seeds, args.frames or exp.frames
-    jobs = build_jobs(presets, policies, noises, seeds, frames)
+    worlds = args.worlds or exp.worlds
+    jobs = build_jobs(presets, policies, noises, seeds, frames, worlds=worlds)
     command = "hydra-env " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.command_line is None else args.command_line
     print(f"bench {exp.name}: {len(jobs)} episodes x {len(policies)} policies ({', '.join(presets)}; noise "
-          f"{', '.join(f'{n:g}' for n in noises)}; {seeds} seeds x {frames} frames) on {args.workers} worker(s)")
+          f"{', '.join(f'{n:g}' for n in noises)}; {worlds} worlds x {seeds} seeds x {frames} frames) on "
+          f"{args.workers} worker(s)")
     t0 = time.time()
     with tqdm(total=len(jobs), desc="episodes", disable=args.quiet) as bar:
         results = run_jobs(jobs, args.workers, progress=bar.update)
-    summary = write_outputs(results, Path(args.out), command)
+    summary = write_outputs(results, Path(args.out), command, resamples=args.bootstrap)
     print(report_markdown(summary))
     print(f"wrote {args.out}/results.json, results.csv, report.md and plots in {time.time() - t0:.0f} s")
     return 0
@@ -377,8 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser(
         "bench", help="run fusion policies on the benchmark and write the paper's tables and plots",
-        description="Policies x presets x pose noise x seeds on the embedded synthetic world; prints the "
-                    "paper-format tables and writes results.json, results.csv, report.md and plots to --out. "
+        description="Policies x presets x pose noise x worlds x seeds on the embedded synthetic worlds; prints the "
+                    "paper-format tables with 95% episode-bootstrap intervals and writes results.json, results.csv, "
+                    "differences.csv, report.md and plots to --out. "
                     "Experiments: " + "; ".join(f"{k}: {e.description}" for k, e in EXPERIMENTS.items()))
     bench.add_argument("--experiment", choices=sorted(EXPERIMENTS), default="main", help="experiment (default main)")
     bench.add_argument("--preset", type=_csv(str), default=None, help="comma-separated presets (arch, latent, churn; heldout, scalability)")
@@ -386,7 +404,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help="policy names (no_fusion late intermediate metadata coalign hydra ...), NAME(k=v) or "
                             "module:Class(k=v)")
     bench.add_argument("--noise", type=_csv(float), default=None, help="comma-separated pose noise sigmas (0,0.4)")
-    bench.add_argument("--seeds", type=_positive_int, default=None, help="episodes (sequences) per setting")
+    bench.add_argument("--worlds", type=_worlds, default=None,
+                       help="world seeds per setting: dataset seeds 4242, 4243, ... (default: the experiment's, "
+                            "5 for main); must not reach a training or tuning seed")
+    bench.add_argument("--seeds", type=_positive_int, default=None,
+                       help="episodes (sequences) per world (default: the experiment's, 1 for main)")
+    bench.add_argument("--bootstrap", type=_positive_int, default=1000,
+                       help="bootstrap resamples of the episodes for every AP's 95%% interval (default 1000)")
     bench.add_argument("--frames", type=_positive_int, default=None, help="frames per episode")
     bench.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
     bench.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder (default out/bench)")

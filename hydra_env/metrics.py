@@ -44,6 +44,7 @@ should be worth 0, 1 or be skipped is a reward-design choice left to the caller.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -58,11 +59,17 @@ __all__ = [
     "IoUFn",
     "APTable",
     "DetectionAccumulator",
+    "EpisodeMatches",
+    "bootstrap_ap",
+    "bootstrap_counts",
     "frame_ap",
     "frame_ap_per_class",
     "greedy_match",
+    "percentile_interval",
+    "pool_matches",
     "precision_recall",
     "voc_ap",
+    "voc_ap_batch",
 ]
 
 DEFAULT_IOU_THRESHOLDS: tuple[float, ...] = (0.3, 0.5, 0.7)
@@ -161,6 +168,24 @@ def voc_ap(recall: ArrayLike, precision: ArrayLike) -> float:
     mpre = np.maximum.accumulate(mpre[::-1])[::-1]
     idx = np.flatnonzero(mrec[1:] != mrec[:-1]) + 1
     return float(np.sum((mrec[idx] - mrec[idx - 1]) * mpre[idx]))
+
+
+def voc_ap_batch(recall: ArrayLike, precision: ArrayLike) -> NDArray[np.float64]:
+    """:func:`voc_ap` of many curves at once, along the last axis (``(..., D)`` -> ``(...)``).
+
+    Same formula; the area sums over every step (steps where recall does not change add an exact
+    0), so results equal :func:`voc_ap` up to floating-point summation order (~1e-16). Used by
+    :func:`bootstrap_ap`, which needs thousands of curves.
+    """
+    rec = np.asarray(recall, dtype=np.float64)
+    prec = np.asarray(precision, dtype=np.float64)
+    if rec.shape != prec.shape:
+        raise ValueError(f"recall and precision must have the same shape; got {rec.shape} and {prec.shape}")
+    lead = rec.shape[:-1]
+    mrec = np.concatenate((np.zeros((*lead, 1)), rec, np.ones((*lead, 1))), axis=-1)
+    mpre = np.concatenate((np.zeros((*lead, 1)), prec, np.zeros((*lead, 1))), axis=-1)
+    mpre = np.flip(np.maximum.accumulate(np.flip(mpre, axis=-1), axis=-1), axis=-1)
+    return np.sum((mrec[..., 1:] - mrec[..., :-1]) * mpre[..., 1:], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -583,11 +608,179 @@ class DetectionAccumulator:
             num_frames=self._n_frames,
         )
 
+    def matches(self) -> EpisodeMatches:
+        """The accumulated matches as arrays (a copy): what :func:`pool_matches` and
+        :func:`bootstrap_ap` need to recompute the AP of any multiset of such accumulations."""
+        n_thr = len(self._thresholds)
+        return EpisodeMatches(
+            classes=self._classes,
+            iou_thresholds=self._thresholds,
+            scores=tuple(np.concatenate(s) if s else np.zeros(0) for s in self._scores),
+            tp=tuple(np.concatenate(f, axis=1) if f else np.zeros((n_thr, 0), dtype=bool) for f in self._tp),
+            n_gt=tuple(self._n_gt),
+            num_frames=self._n_frames,
+        )
+
     def __repr__(self) -> str:
         return (
             f"DetectionAccumulator(classes={self._classes!r}, "
             f"iou_thresholds={self._thresholds!r}, num_frames={self._n_frames})"
         )
+
+
+# ---------------------------------------------------------------------------------------------
+# Pooled matches and the episode-level bootstrap
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EpisodeMatches:
+    """Matched detections of a set of frames (typically one episode), as plain arrays.
+
+    Matching is per frame and never looks at other frames, so the dataset-level AP of any
+    multiset of such sets follows from these arrays alone: only the global sort and the VOC area
+    are recomputed. That is what makes the episode bootstrap (:func:`bootstrap_ap`) cheap.
+
+    Attributes:
+        classes / iou_thresholds: as the accumulator that produced them.
+        scores: per class, ``(D_c,)`` scores in arrival order (frame order, then matching order).
+        tp: per class, ``(T, D_c)`` TP flags aligned with ``scores``.
+        n_gt: GT count per class.
+        num_frames: frames matched.
+    """
+
+    classes: tuple[str, ...]
+    iou_thresholds: tuple[float, ...]
+    scores: tuple[NDArray[np.float64], ...]
+    tp: tuple[NDArray[np.bool_], ...]
+    n_gt: tuple[int, ...]
+    num_frames: int
+
+    def table(self) -> APTable:
+        """The AP table of these frames: same code (:func:`precision_recall`, :func:`voc_ap`) and
+        the same numbers as :meth:`DetectionAccumulator.table` over the same frames in that order."""
+        per_class = tuple(
+            tuple(
+                None if self.n_gt[c] == 0
+                else voc_ap(*reversed(precision_recall(self.scores[c], self.tp[c][t], self.n_gt[c])))
+                for t in range(len(self.iou_thresholds))
+            )
+            for c in range(len(self.classes))
+        )
+        totals = tuple(_mean_present([row[t] for row in per_class]) for t in range(len(self.iou_thresholds)))
+        return APTable(self.classes, self.iou_thresholds, per_class, totals, self.n_gt, self.num_frames)
+
+
+def pool_matches(parts: Sequence[EpisodeMatches]) -> EpisodeMatches:
+    """The matches of ``parts`` concatenated in order (as if one accumulator had seen every frame)."""
+    if not parts:
+        raise ValueError("pool_matches needs at least one EpisodeMatches")
+    first = parts[0]
+    for i, p in enumerate(parts):
+        if p.classes != first.classes or p.iou_thresholds != first.iou_thresholds:
+            raise ValueError(
+                f"parts[{i}] has classes {p.classes} / thresholds {p.iou_thresholds}; "
+                f"parts[0] has {first.classes} / {first.iou_thresholds}"
+            )
+    n_cls = len(first.classes)
+    return EpisodeMatches(
+        classes=first.classes,
+        iou_thresholds=first.iou_thresholds,
+        scores=tuple(np.concatenate([p.scores[c] for p in parts]) for c in range(n_cls)),
+        tp=tuple(np.concatenate([p.tp[c] for p in parts], axis=1) for c in range(n_cls)),
+        n_gt=tuple(sum(p.n_gt[c] for p in parts) for c in range(n_cls)),
+        num_frames=sum(p.num_frames for p in parts),
+    )
+
+
+def bootstrap_counts(n_episodes: int, resamples: int, seed: int) -> NDArray[np.int64]:
+    """``(resamples, n_episodes)``: how often each episode is drawn in each bootstrap resample
+    (``n_episodes`` draws with replacement, ``np.random.default_rng(seed)``: deterministic)."""
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1; got {n_episodes}")
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1; got {resamples}")
+    draws = np.random.default_rng(seed).integers(0, n_episodes, size=(resamples, n_episodes))
+    flat = draws + n_episodes * np.arange(resamples)[:, None]
+    return np.bincount(flat.ravel(), minlength=resamples * n_episodes).reshape(resamples, n_episodes)
+
+
+def bootstrap_ap(episodes: Sequence[EpisodeMatches], counts: ArrayLike,
+                 max_elements: int = 1 << 22) -> NDArray[np.float64]:
+    """Dataset-level AP of every bootstrap resample of ``episodes``.
+
+    Args:
+        episodes: ``E`` episodes' matches (same classes and thresholds).
+        counts: ``(R, E)`` non-negative ints, episode ``e``'s multiplicity in resample ``r``
+            (:func:`bootstrap_counts`; pass the same counts for policies that played the same
+            episodes to get paired resamples).
+        max_elements: memory bound of one chunk of resamples (``chunk * T * D`` floats).
+
+    Returns:
+        ``(R, T, C + 1)`` float64: AP per resample, threshold and class, last column the total
+        (mean over the classes present in that resample); NaN where a class has no GT in a
+        resample (absent, as ``None`` in :class:`APTable`).
+
+    A resample is the episodes in their original order, each repeated ``counts[r, e]`` times; a
+    repeated detection is one weighted step of the precision/recall curve (its copies are
+    adjacent in the global sort, and precision never drops inside a run of TPs, so the VOC area
+    is the same). Only ties of equal scores *across* copies could order differently than an
+    explicit concatenation would. The global sort is done once; each resample costs two cumsums.
+    """
+    if not episodes:
+        raise ValueError("bootstrap_ap needs at least one episode")
+    k = np.asarray(counts)
+    if k.ndim != 2 or k.shape[1] != len(episodes):
+        raise ValueError(f"counts must have shape (R, {len(episodes)}); got {k.shape}")
+    if np.any(k < 0):
+        raise ValueError("counts must be non-negative")
+    pooled = pool_matches(episodes)
+    sizes = np.array([[e.scores[c].size for c in range(len(pooled.classes))] for e in episodes])
+    per_class = [
+        _resampled_class_ap(pooled.scores[c], pooled.tp[c], np.repeat(np.arange(len(episodes)), sizes[:, c]),
+                            np.array([e.n_gt[c] for e in episodes]), k, max_elements)
+        for c in range(len(pooled.classes))
+    ]
+    aps = np.stack(per_class, axis=-1)  # (R, T, C)
+    present = ~np.isnan(aps)
+    n_present = present.sum(axis=-1)
+    total = np.where(n_present > 0, np.where(present, aps, 0.0).sum(axis=-1) / np.maximum(n_present, 1), np.nan)
+    return np.concatenate((aps, total[..., None]), axis=-1)
+
+
+def _resampled_class_ap(scores: NDArray[np.float64], tp: NDArray[np.bool_], episode: NDArray[np.intp],
+                        n_gt: NDArray[np.int64], counts: NDArray[np.int64], max_elements: int) -> NDArray[np.float64]:
+    """``(R, T)`` AP of one class for every resample (NaN where the resample has no GT of it)."""
+    n_res, n_thr = counts.shape[0], tp.shape[0]
+    gt = counts @ n_gt  # (R,)
+    out = np.full((n_res, n_thr), np.nan)
+    if scores.size == 0:
+        out[gt > 0] = 0.0
+        return out
+    order = _descending(scores)
+    flags = tp[:, order].astype(np.float64)  # (T, D)
+    weights_of = counts[:, episode[order]]  # (R, D)
+    chunk = max(1, max_elements // (n_thr * scores.size))
+    for r0 in range(0, n_res, chunk):
+        w = weights_of[r0 : r0 + chunk].astype(np.float64)
+        cum_tp = np.cumsum(w[:, None, :] * flags[None], axis=-1)  # (r, T, D)
+        cum_n = np.maximum(np.cumsum(w, axis=-1), 1.0)[:, None, :]
+        g = gt[r0 : r0 + chunk]
+        ap = voc_ap_batch(cum_tp / np.maximum(g, 1)[:, None, None], cum_tp / cum_n)
+        out[r0 : r0 + chunk] = np.where((g > 0)[:, None], ap, np.nan)
+    return out
+
+
+def percentile_interval(samples: ArrayLike, level: float = 0.95) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Percentile interval over axis 0 (the resamples), NaN samples ignored; NaN where all are."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must lie in (0, 1); got {level}")
+    s = np.asarray(samples, dtype=np.float64)
+    tail = 50.0 * (1.0 - level)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices: absent classes
+        low, high = np.nanpercentile(s, [tail, 100.0 - tail], axis=0)
+    return low, high
 
 
 # ---------------------------------------------------------------------------------------------

@@ -12,6 +12,11 @@
   never saw in training).
 
 Domain-score statistics and CoAlign vs AG-PGO iteration counts come out of ``main``'s HyDRA runs.
+
+Every experiment plays each setting on ``worlds`` world seeds (dataset seeds ``BENCH_DATA_SEED +
+w``) with ``seeds`` episodes (sequences) each: by default 5 worlds x 1 episode, so that each AP
+and its bootstrap interval rest on five independently drawn scenes at the cost of about 5 of
+today's episodes per setting.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hydra_env.bench.policies import PolicySpec, parse_policy
-from hydra_env.bench.runner import Job
+from hydra_env.bench.runner import Job, world_seeds
 
 __all__ = ["EXPERIMENTS", "Experiment", "build_jobs"]
 
@@ -35,27 +40,29 @@ class Experiment:
     presets: tuple[str, ...]
     policies: tuple[str, ...]
     noises: tuple[float, ...]
-    seeds: int
+    worlds: int  # world seeds (dataset seeds BENCH_DATA_SEED + w)
+    seeds: int  # episodes (sequences) per world
     frames: int
     description: str
 
 
+THRESHOLD_POLICIES = (tuple(f"hydra(tau={t}, alignment=0)" for t in (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5))
+                      + tuple(f"hydra(sigma={s}, alignment=0)" for s in (0.02, 0.05, 0.2, 0.5)))
+
 EXPERIMENTS: dict[str, Experiment] = {
-    "main": Experiment("main", ("arch", "latent"), MAIN_POLICIES, (0.0, 0.4), 3, 20,
+    "main": Experiment("main", ("arch", "latent"), MAIN_POLICIES, (0.0, 0.4), 5, 1, 20,
                        "architecture and latent tables, clean and sigma 0.4"),
     "noise": Experiment("noise", ("latent",), ("no_fusion", "late", "intermediate", "coalign", "hydra"),
-                        (0.0, 0.2, 0.4, 0.6), 3, 20, "AP vs pose noise"),
-    "ablation": Experiment("ablation", ("arch",), ("late", "late_agpgo", "hydra_noalign", "hydra"), (0.4,), 3, 20,
+                        (0.0, 0.2, 0.4, 0.6), 5, 1, 20, "AP vs pose noise"),
+    "ablation": Experiment("ablation", ("arch",), ("late", "late_agpgo", "hydra_noalign", "hydra"), (0.4,), 5, 1, 20,
                            "classifier x AG-PGO at sigma 0.4"),
-    "scalability": Experiment("scalability", ("scalability",), ("late", "hydra"), (0.0,), 2, 15,
+    "scalability": Experiment("scalability", ("scalability",), ("late", "hydra"), (0.0,), 5, 1, 15,
                               "1..8 H_P collaborators: AP and per-step time"),
-    "threshold": Experiment("threshold", ("latent", "arch"),
-                            tuple(f"hydra(tau={t}, alignment=0)" for t in (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5))
-                            + tuple(f"hydra(sigma={s}, alignment=0)" for s in (0.02, 0.05, 0.2, 0.5)),
-                            (0.0,), 2, 15, "HyDRA over tau and sigma: AP and routing accuracy"),
-    "churn": Experiment("churn", ("churn",), MAIN_POLICIES, (0.0, 0.4), 3, 30, "agents arriving and leaving"),
+    "threshold": Experiment("threshold", ("latent", "arch"), THRESHOLD_POLICIES, (0.0,), 5, 1, 15,
+                            "HyDRA over tau and sigma: AP and routing accuracy"),
+    "churn": Experiment("churn", ("churn",), MAIN_POLICIES, (0.0, 0.4), 5, 1, 30, "agents arriving and leaving"),
     "router": Experiment("router", ("latent", "arch", "churn", "heldout"),
-                         ("no_fusion", "late", "intermediate", "coalign", "hydra", "learned"), (0.0, 0.4), 3, 20,
+                         ("no_fusion", "late", "intermediate", "coalign", "hydra", "learned"), (0.0, 0.4), 5, 1, 20,
                          "learned router vs HyDRA and baselines, incl. a setting held out of its training"),
 }
 
@@ -64,31 +71,41 @@ HELDOUT_KINDS = ("pp-d0-s0", "pp-d2-s2", "pp-d2-s2")
 
 
 def build_jobs(presets: Sequence[str], policies: Sequence[str], noises: Sequence[float], seeds: int,
-               frames: int, max_collaborators: int = 8) -> list[Job]:
-    """Jobs of every (preset, noise, seed); preset ``scalability`` expands to 1..max_collaborators H_P agents."""
+               frames: int, max_collaborators: int = 8, worlds: int = 1) -> list[Job]:
+    """Jobs of every (preset, noise, world, seed): ``worlds`` world seeds (:func:`world_seeds`,
+    ``ValueError`` on a reserved seed) x ``seeds`` sequences each; preset ``scalability`` expands to
+    1..max_collaborators H_P agents."""
     specs: tuple[PolicySpec, ...] = tuple(parse_policy(p) for p in policies)
     jobs = []
     for preset in presets:
         for noise in noises:
-            for seed in range(seeds):
-                if preset == "scalability":
-                    jobs.extend(_scalability_jobs(noise, seed, frames, specs, max_collaborators))
-                elif preset == "heldout":
-                    jobs.append(_heldout_job(noise, seed, frames, specs))
-                else:
-                    jobs.append(Job(preset, float(noise), seed, frames, specs))
+            for world in world_seeds(worlds):
+                for seed in range(seeds):
+                    jobs.extend(_setting_jobs(preset, float(noise), world, seed, frames, specs, max_collaborators))
     return jobs
 
 
-def _heldout_job(noise: float, seed: int, frames: int, specs: tuple[PolicySpec, ...]) -> Job:
+def _setting_jobs(preset: str, noise: float, world: int, seed: int, frames: int, specs: tuple[PolicySpec, ...],
+                  max_collaborators: int) -> list[Job]:
+    """The job(s) of one episode of one preset: ``scalability`` and ``heldout`` build their own agents."""
+    if preset == "scalability":
+        return _scalability_jobs(noise, world, seed, frames, specs, max_collaborators)
+    if preset == "heldout":
+        return [_heldout_job(noise, world, seed, frames, specs)]
+    return [Job(preset, noise, seed, frames, specs, world=world)]
+
+
+def _heldout_job(noise: float, world: int, seed: int, frames: int, specs: tuple[PolicySpec, ...]) -> Job:
     from hydra_env.config import AgentSpec, ChurnConfig, PoseNoise
 
     churn = ChurnConfig(initial=tuple(AgentSpec(m) for m in HELDOUT_KINDS), leave_out_of_range=False,
                         pose_noise=PoseNoise.sigma(noise))
-    return Job("latent", float(noise), seed, frames, specs, overrides=(("churn", churn),), tag="heldout d2")
+    return Job("latent", float(noise), seed, frames, specs, overrides=(("churn", churn),), tag="heldout d2",
+               world=world)
 
 
-def _scalability_jobs(noise: float, seed: int, frames: int, specs: tuple[PolicySpec, ...], k_max: int) -> list[Job]:
+def _scalability_jobs(noise: float, world: int, seed: int, frames: int, specs: tuple[PolicySpec, ...],
+                      k_max: int) -> list[Job]:
     from hydra_env.config import AgentSpec, ChurnConfig, PoseNoise
 
     out = []
@@ -96,5 +113,6 @@ def _scalability_jobs(noise: float, seed: int, frames: int, specs: tuple[PolicyS
         churn = ChurnConfig(initial=(AgentSpec("pp-d0-s0"),) * k, leave_out_of_range=False,
                             pose_noise=PoseNoise.sigma(noise))
         out.append(Job("latent", noise, seed, frames, specs, overrides=(("churn", churn), ("comm_range", 120.0)),
-                       tag=f"k={k}", scenario=(("num_cavs", (k_max + 2, k_max + 2)), ("num_rsus", (2, 2)))))
+                       tag=f"k={k}", scenario=(("num_cavs", (k_max + 2, k_max + 2)), ("num_rsus", (2, 2))),
+                       world=world))
     return out

@@ -1,4 +1,7 @@
-"""Benchmark plots (matplotlib, Agg): AP vs noise, scalability, domain scores, threshold sweep, BEV examples."""
+"""Benchmark plots (matplotlib, Agg): AP vs noise, scalability, domain scores, threshold sweep, BEV examples.
+
+Every AP is drawn with error bars: its episode-bootstrap interval (``summary["intervals"]``).
+"""
 
 from __future__ import annotations
 
@@ -24,6 +27,21 @@ def _figure(ncols: int = 1, width: float = 5.0, height: float = 4.0):  # noqa: A
     return fig, [fig.add_subplot(1, ncols, i + 1) for i in range(ncols)]
 
 
+def _ap_and_err(summary: dict[str, Any], key: tuple, iou: float) -> tuple[float, float, float]:
+    """(AP, distance down to the interval's low, distance up to its high) of total AP at ``iou``;
+    an absent AP plots as 0 without a bar."""
+    ap = summary["tables"][key].get(iou)
+    low, high = summary["intervals"][key].interval(iou)
+    if ap is None or low is None or high is None:
+        return ap or 0.0, 0.0, 0.0
+    return ap, max(ap - low, 0.0), max(high - ap, 0.0)
+
+
+def _errorbar(ax, xs: Sequence[float], points: Sequence[tuple[float, float, float]], **kw: Any) -> None:  # noqa: ANN001
+    ys, down, up = (list(v) for v in zip(*points)) if points else ([], [], [])
+    ax.errorbar(xs, ys, yerr=[down, up], capsize=3, **kw)
+
+
 def write_plots(summary: dict[str, Any], results: Sequence[EpisodeResult], out: Path) -> list[Path]:
     """Every plot the results support; returns the files written."""
     written = []
@@ -36,9 +54,10 @@ def write_plots(summary: dict[str, Any], results: Sequence[EpisodeResult], out: 
 
 def _noise_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
     by = defaultdict(dict)
-    for (preset, noise, tag, policy), t in summary["tables"].items():
+    for key in summary["tables"]:
+        preset, noise, tag, policy = key
         if not tag:
-            by[(preset, policy)][noise] = t
+            by[(preset, policy)][noise] = key
     presets = sorted({p for p, _ in by if len(by[(p, _)]) > 1})
     if not presets:
         return None
@@ -46,14 +65,15 @@ def _noise_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
     for i, preset in enumerate(presets):
         for j, iou in enumerate((0.5, 0.7)):
             ax = axes[2 * i + j]
-            for (p, policy), series in sorted(by.items()):
-                if p != preset:
-                    continue
+            rows = [(policy, series) for (p, policy), series in sorted(by.items()) if p == preset]
+            for n, (policy, series) in enumerate(rows):
                 xs = sorted(series)
-                ax.plot(xs, [series[x].get(iou) or 0.0 for x in xs], marker="o", label=policy)
+                dodge = 0.006 * (n - (len(rows) - 1) / 2)  # side by side, so the bars stay readable
+                _errorbar(ax, [x + dodge for x in xs], [_ap_and_err(summary, series[x], iou) for x in xs],
+                          marker="o", label=policy)
             ax.set_xlabel("pose noise sigma (m, deg)")
             ax.set_ylabel(f"total AP@{iou:g}")
-            ax.set_title(f"{preset}: AP@{iou:g} vs pose noise")
+            ax.set_title(f"{preset}: AP@{iou:g} vs pose noise (95% bootstrap intervals)", fontsize=9)
             ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.tight_layout()
@@ -68,17 +88,18 @@ def _scalability_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN0
     for r in results:
         if re.fullmatch(r"k=\d+", r.job.tag or ""):
             mean_k[(r.job.tag, r.policy)].extend(s.collaborators for s in r.steps)
-    for (preset, noise, tag, policy), t in summary["tables"].items():
+    for key in summary["tables"]:
+        preset, noise, tag, policy = key
         if re.fullmatch(r"k=\d+", tag or ""):
             k = float(np.mean(mean_k[(tag, policy)]))
-            ap[policy][k] = t.get(0.5) or 0.0
-            ms[policy][k] = summary["step_ms"][(preset, noise, tag, policy)]
+            ap[policy][k] = _ap_and_err(summary, key, 0.5)
+            ms[policy][k] = summary["step_ms"][key]
     if not ap:
         return None
     fig, (a1, a2) = _figure(2)
     for policy in sorted(ap):
         ks = sorted(ap[policy])
-        a1.plot(ks, [ap[policy][k] for k in ks], marker="o", label=policy)
+        _errorbar(a1, ks, [ap[policy][k] for k in ks], marker="o", label=policy)
         a2.plot(ks, [ms[policy][k] for k in ks], marker="o", label=policy)
     a1.set_xlabel("H_P collaborators (mean present)")
     a1.set_ylabel("total AP@0.5")
@@ -119,10 +140,11 @@ def _threshold_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
     pattern = re.compile(r"hydra\((tau|sigma)=([0-9.]+)")
     acc = summary["routing_accuracy"]
     series = defaultdict(dict)
-    for (preset, noise, tag, policy), t in summary["tables"].items():
+    for key in summary["tables"]:
+        preset, noise, tag, policy = key
         m = pattern.match(policy)
         if m:
-            series[(m.group(1), preset)][float(m.group(2))] = (t.get(0.5) or 0.0, acc.get(policy, np.nan))
+            series[(m.group(1), preset)][float(m.group(2))] = (_ap_and_err(summary, key, 0.5), acc.get(policy, np.nan))
     if not series:
         return None
     params = sorted({p for p, _ in series})
@@ -132,7 +154,7 @@ def _threshold_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
             if p != param:
                 continue
             xs = sorted(s)
-            ax.plot(xs, [s[x][0] for x in xs], marker="o", label=f"{preset} AP@0.5")
+            _errorbar(ax, xs, [s[x][0] for x in xs], marker="o", label=f"{preset} AP@0.5")
         xs_all = sorted({x for (p, _), s in series.items() if p == param for x in s})
         accs = [np.nanmean([s[x][1] for (p, _), s in series.items() if p == param and x in s]) for x in xs_all]
         ax.plot(xs_all, accs, "k--", marker="s", label="routing accuracy")

@@ -1,41 +1,74 @@
-"""Benchmark outputs: paper-format tables (Markdown, best in bold), JSON/CSV records and plots."""
+"""Benchmark outputs: paper-format tables with intervals (Markdown, best in bold), JSON/CSV records, plots.
+
+Every AP is printed as ``point [low, high]``: the point is the dataset-level AP over all frames of
+the setting's episodes (HEAL protocol, global sort), the brackets its 95% episode-level bootstrap
+percentile interval (:mod:`hydra_env.bench.intervals`). Paired differences between policies (each
+minus ``late``, HyDRA minus each baseline) get the same treatment, marked ``*`` when the interval
+excludes 0.
+"""
 
 from __future__ import annotations
 
 import csv
 import json
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hydra_env import CLASS_NAMES
-from hydra_env.bench.runner import EpisodeResult, accumulate, job_record
+from hydra_env.bench.intervals import (BOOTSTRAP_LEVEL, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CellAP, Difference,
+                                       cell_intervals, paired_differences)
+from hydra_env.bench.runner import EpisodeResult, job_record
 from hydra_env.metrics import APTable
 
-__all__ = ["domain_score_table", "markdown_table", "routing_accuracy", "summarise", "write_outputs"]
+__all__ = ["ap_records", "difference_records", "difference_table", "domain_score_table", "markdown_table",
+           "routing_accuracy", "summarise", "write_outputs"]
 
 IOUS = (0.3, 0.5, 0.7)
 COLUMNS = (*CLASS_NAMES, "total")
 
 
-def _cell(v: float | None) -> str:
-    return "-" if v is None else f"{v:.4f}"
+def _cell(v: float | None, interval: tuple[float | None, float | None] | None = None) -> str:
+    if v is None:
+        return "-"
+    if interval is None or interval[0] is None or interval[1] is None:
+        return f"{v:.3f}"
+    return f"{v:.3f} [{interval[0]:.3f}, {interval[1]:.3f}]"
 
 
-def markdown_table(rows: dict[str, APTable], title: str = "") -> str:
-    """Rows = policies; columns = AP@0.3/0.5/0.7 x classes + total; best of each column in bold."""
+def markdown_table(rows: dict[str, APTable], title: str = "", intervals: Mapping[str, CellAP] | None = None) -> str:
+    """Rows = policies; columns = AP@0.3/0.5/0.7 x classes + total, each ``AP [low, high]`` when
+    ``intervals`` (per row name) are given; the best point estimate of each column in bold."""
     head = "| Method | " + " | ".join(f"AP@{t:g} {c}" for t in IOUS for c in COLUMNS) + " |"
     sep = "|---" * (1 + len(IOUS) * len(COLUMNS)) + "|"
-    values = {name: [table.get(t, None if c == "total" else c) for t in IOUS for c in COLUMNS]
-              for name, table in rows.items()}
-    best = [max((v[i] for v in values.values() if v[i] is not None), default=None) for i in range(len(IOUS) * len(COLUMNS))]
+    keys = [(t, None if c == "total" else c) for t in IOUS for c in COLUMNS]
+    values = {name: [table.get(t, c) for t, c in keys] for name, table in rows.items()}
+    best = [max((v[i] for v in values.values() if v[i] is not None), default=None) for i in range(len(keys))]
     lines = ([f"**{title}**", ""] if title else []) + [head, sep]
     for name, vals in values.items():
-        cells = [f"**{_cell(v)}**" if v is not None and v == best[i] else _cell(v) for i, v in enumerate(vals)]
+        cell = intervals.get(name) if intervals else None
+        texts = [_cell(v, cell.interval(*keys[i]) if cell else None) for i, v in enumerate(vals)]
+        cells = [f"**{s}**" if v is not None and v == best[i] else s for i, (v, s) in enumerate(zip(vals, texts))]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _signed(d: Difference, iou: float) -> str:
+    v, low, high = d.at(iou)
+    if v is None or low is None or high is None:
+        return "-"
+    return f"{v:+.3f} [{low:+.3f}, {high:+.3f}]" + (" *" if d.excludes_zero(iou) else "")
+
+
+def difference_table(diffs: Sequence[Difference], title: str = "") -> str:
+    """Paired differences of total AP (policy minus reference, same resampled episodes); ``*``
+    marks an interval that excludes 0."""
+    lines = ([f"**{title}**", ""] if title else []) + [
+        "| Difference | " + " | ".join(f"AP@{t:g} total" for t in IOUS) + " |", "|---" * (1 + len(IOUS)) + "|"]
+    lines += [f"| {d.policy} - {d.reference} | " + " | ".join(_signed(d, t) for t in IOUS) + " |" for d in diffs]
     return "\n".join(lines)
 
 
@@ -63,9 +96,12 @@ def domain_score_table(results: Sequence[EpisodeResult]) -> dict[tuple[float, st
             for k, v in sorted(scores.items())}
 
 
-def summarise(results: Sequence[EpisodeResult]) -> dict[str, Any]:
-    """Everything the report prints, as plain data."""
-    tables = accumulate(results, lambda r: (r.job.preset, r.job.noise, r.job.tag, r.policy))
+def summarise(results: Sequence[EpisodeResult], resamples: int = BOOTSTRAP_RESAMPLES,
+              seed: int = BOOTSTRAP_SEED) -> dict[str, Any]:
+    """Everything the report prints, as plain data: ``tables`` (cell -> APTable, the pooled AP),
+    ``intervals`` (cell -> CellAP), ``differences`` ((preset, noise, tag, policy, reference) ->
+    Difference), timings, routing, domain scores, iterations and the episodes played."""
+    cells = cell_intervals(results, resamples, seed)
     steps_ms: dict[tuple, list[float]] = defaultdict(list)
     iters: dict[tuple, list[int]] = defaultdict(list)
     for r in results:
@@ -74,7 +110,13 @@ def summarise(results: Sequence[EpisodeResult]) -> dict[str, Any]:
             for op, n in s.iterations.items():
                 iters[(r.job.noise, r.policy, op)].append(n)
     return {
-        "tables": tables,
+        "tables": {k: c.table for k, c in cells.items()},
+        "intervals": cells,
+        "differences": paired_differences(cells),
+        "bootstrap": {"unit": "episode", "resamples": resamples, "seed": seed, "level": BOOTSTRAP_LEVEL,
+                      "interval": "percentile"},
+        "worlds": sorted({r.job.world for r in results}),
+        "seeds_per_world": len({r.job.seed for r in results}),
         "step_ms": {k: float(np.median(v)) for k, v in steps_ms.items()},
         "routing_accuracy": routing_accuracy(results),
         "domain_scores": domain_score_table(results),
@@ -89,12 +131,33 @@ def _group_tables(tables: dict[tuple, APTable]) -> dict[tuple, dict[str, APTable
     return groups
 
 
+def _header(summary: dict[str, Any]) -> list[str]:
+    b, worlds = summary["bootstrap"], summary["worlds"]
+    span = f"{worlds[0]}..{worlds[-1]}" if len(worlds) > 1 else f"{worlds[0]}"
+    return [f"Episodes per setting: {len(worlds)} world(s) (dataset seeds {span}) x {summary['seeds_per_world']} "
+            "sequence(s); every policy plays the same episodes.",
+            "",
+            f"Format: `AP [low, high]`: AP over all frames of the setting (HEAL protocol, global sort) and its "
+            f"{b['level']:.0%} {b['interval']} interval from an {b['unit']}-level bootstrap ({b['resamples']} "
+            f"resamples of the episodes with replacement, seed {b['seed']}). Bold: best AP of the column. "
+            "Differences are paired (both policies on the same resampled episodes); `*`: the interval excludes 0. "
+            "With few episodes the percentile interval is rough and tends to be narrow.",
+            ""]
+
+
 def report_markdown(summary: dict[str, Any], command: str = "") -> str:
     """The whole report as Markdown."""
     out = [f"Command: `{command}`", ""] if command else []
+    out += _header(summary)
+    diffs: dict[tuple, list[Difference]] = defaultdict(list)
+    for (preset, noise, tag, _, _), d in summary["differences"].items():
+        diffs[(preset, noise, tag)].append(d)
     for (preset, noise, tag), rows in sorted(_group_tables(summary["tables"]).items(), key=lambda kv: str(kv[0])):
         title = f"{preset}{' ' + tag if tag else ''}, pose noise sigma = {noise:g}"
-        out += [markdown_table(rows, title), ""]
+        cells = {p: summary["intervals"][(preset, noise, tag, p)] for p in rows}
+        out += [markdown_table(rows, title, cells), ""]
+        if diffs[(preset, noise, tag)]:
+            out += [difference_table(diffs[(preset, noise, tag)], f"{title}: paired differences"), ""]
     if summary["routing_accuracy"]:
         out += ["**Routing accuracy** (H_P -> INTERMEDIATE, X -> LATE, share of agent-frames)", "",
                 "| policy | accuracy |", "|---|---|"]
@@ -111,25 +174,61 @@ def report_markdown(summary: dict[str, Any], command: str = "") -> str:
     return "\n".join(out)
 
 
-def write_outputs(results: Sequence[EpisodeResult], out: Path, command: str = "") -> dict[str, Any]:
-    """``results.json``, ``results.csv``, ``report.md`` and the plots into ``out``; returns the summary."""
-    out.mkdir(parents=True, exist_ok=True)
-    summary = summarise(results)
+def ap_records(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """One record per (cell, IoU, class): ``ap`` with ``ap_low`` / ``ap_high`` (None when absent)."""
     records = []
-    for (preset, noise, tag, policy), table in summary["tables"].items():
+    for (preset, noise, tag, policy), cell in summary["intervals"].items():
         for t in IOUS:
             for c in COLUMNS:
+                cls = None if c == "total" else c
+                low, high = cell.interval(t, cls)
                 records.append({"preset": preset, "noise": noise, "tag": tag, "policy": policy, "iou": t, "class": c,
-                                "ap": table.get(t, None if c == "total" else c)})
-    with (out / "results.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["preset", "noise", "tag", "policy", "iou", "class", "ap"])
+                                "ap": cell.table.get(t, cls), "ap_low": low, "ap_high": high})
+    return records
+
+
+def difference_records(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """One record per (paired difference, IoU, class): ``diff``, ``low``, ``high``, ``excludes_zero``."""
+    records = []
+    for (preset, noise, tag, _, _), d in summary["differences"].items():
+        for t in IOUS:
+            for c in COLUMNS:
+                cls = None if c == "total" else c
+                v, low, high = d.at(t, cls)
+                records.append({"preset": preset, "noise": noise, "tag": tag, "policy": d.policy,
+                                "reference": d.reference, "iou": t, "class": c, "diff": v, "low": low, "high": high,
+                                "excludes_zero": d.excludes_zero(t, cls)})
+    return records
+
+
+def _write_csv(path: Path, records: list[dict[str, Any]], fields: Sequence[str]) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(fields))
         w.writeheader()
         w.writerows(records)
+
+
+def write_outputs(results: Sequence[EpisodeResult], out: Path, command: str = "",
+                  resamples: int = BOOTSTRAP_RESAMPLES) -> dict[str, Any]:
+    """``results.json``, ``results.csv``, ``differences.csv``, ``report.md`` and the plots into ``out``;
+    returns the summary."""
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarise(results, resamples)
+    records, diffs = ap_records(summary), difference_records(summary)
+    _write_csv(out / "results.csv", records,
+               ["preset", "noise", "tag", "policy", "iou", "class", "ap", "ap_low", "ap_high"])
+    _write_csv(out / "differences.csv", diffs,
+               ["preset", "noise", "tag", "policy", "reference", "iou", "class", "diff", "low", "high",
+                "excludes_zero"])
     jobs = {id(r.job): job_record(r.job) for r in results}
     payload = {
         "command": command,
+        "worlds": summary["worlds"],
+        "seeds_per_world": summary["seeds_per_world"],
+        "bootstrap": summary["bootstrap"],
         "jobs": list(jobs.values()),
         "ap": records,
+        "differences": diffs,
         "step_ms_median": [{"preset": k[0], "noise": k[1], "tag": k[2], "policy": k[3], "ms": v}
                            for k, v in summary["step_ms"].items()],
         "routing_accuracy": summary["routing_accuracy"],

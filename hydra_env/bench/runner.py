@@ -1,10 +1,12 @@
-"""Benchmark runner: policies x presets x pose noise x seeds, in parallel worker processes.
+"""Benchmark runner: policies x presets x pose noise x worlds x seeds, in parallel worker processes.
 
-A *job* is one (preset, noise, seed): a worker builds the env once and plays the same episode
-(same sequence, same agents, same noise draws: ``reset(seed=...)`` fixes all of it) with every
-policy in turn, so the perception cache is shared across policies and the comparison is paired.
-Each step's final and ground-truth boxes come back to the parent, which accumulates AP per
-(preset, noise, policy) over all seeds (the HEAL protocol needs every frame's detections).
+A *job* is one (preset, noise, world, seed): a worker builds the env once and plays the same
+episode (same sequence, same agents, same noise draws: ``reset(seed=...)`` fixes all of it) with
+every policy in turn, so the perception cache is shared across policies and the comparison is
+paired. The *world* is the dataset seed of the scenes (``BENCH_DATA_SEED + w``, ``--worlds``), the
+*seed* the sequence index inside it. Each step's final and ground-truth boxes come back to the
+parent, which pools AP per (preset, noise, tag, policy) over all episodes (the HEAL protocol needs
+every frame's detections) and bootstraps it over episodes (:mod:`hydra_env.bench.intervals`).
 """
 
 from __future__ import annotations
@@ -22,11 +24,38 @@ import numpy as np
 from hydra_env.bench.policies import PolicySpec
 from hydra_env.data.synthetic import DatasetConfig
 from hydra_env.metrics import APTable, DetectionAccumulator
+from hydra_env.perception.train_config import TRAIN_DATA_SEED, VAL_DATA_SEED  # torch-free
 
-__all__ = ["BENCH_DATA_SEED", "EpisodeResult", "Job", "StepRecord", "accumulate", "run_job", "run_jobs"]
+__all__ = ["BENCH_DATA_SEED", "RESERVED_DATA_SEEDS", "EpisodeResult", "Job", "StepRecord", "accumulate",
+           "reset_seed", "run_job", "run_jobs", "world_seeds"]
 
 BENCH_DATA_SEED = 4242
-"""Dataset seed of the benchmark's scenes (neither the detectors' training nor validation split)."""
+"""Dataset seed of the benchmark's first world (neither the detectors' training nor validation split)."""
+
+RESERVED_DATA_SEEDS: dict[int, str] = {
+    0: "the router's training (policies/train_router.py data_seed) and the env's default dataset",
+    TRAIN_DATA_SEED: "the detectors' training split (TRAIN_DATA_SEED)",
+    VAL_DATA_SEED: "the detectors' validation split (VAL_DATA_SEED)",
+    **{s: "held-out tuning seeds 7001..7010" for s in range(7001, 7011)},
+}
+"""Dataset seeds the bench must never play: models were trained, validated or tuned on them."""
+
+
+def world_seeds(worlds: int) -> tuple[int, ...]:
+    """Dataset seeds of ``worlds`` bench worlds: ``BENCH_DATA_SEED + w`` for ``w < worlds``.
+
+    Raises ``ValueError`` (naming ``--worlds``) when ``worlds < 1`` or when a world would reuse a
+    seed of :data:`RESERVED_DATA_SEEDS` (results there would not be held out).
+    """
+    if isinstance(worlds, bool) or not isinstance(worlds, (int, np.integer)) or worlds < 1:
+        raise ValueError(f"--worlds must be an integer >= 1; got {worlds!r}")
+    seeds = tuple(BENCH_DATA_SEED + w for w in range(int(worlds)))
+    clash = [s for s in seeds if s in RESERVED_DATA_SEEDS]
+    if clash:
+        limit = clash[0] - BENCH_DATA_SEED
+        raise ValueError(f"--worlds {worlds} would play dataset seed {clash[0]}, reserved for "
+                         f"{RESERVED_DATA_SEEDS[clash[0]]}; use --worlds <= {limit}")
+    return seeds
 
 
 @dataclass(frozen=True)
@@ -41,6 +70,11 @@ class Job:
     overrides: tuple[tuple[str, Any], ...] = ()  # extra EnvConfig fields (e.g. churn for scalability)
     tag: str = ""  # experiment label (e.g. number of collaborators)
     scenario: tuple[tuple[str, Any], ...] = ()  # ScenarioConfig fields of the episode's world (e.g. more CAVs)
+    world: int = BENCH_DATA_SEED  # dataset seed of the scenes; ``seed`` is the sequence index inside it
+
+    def __post_init__(self) -> None:
+        if self.world in RESERVED_DATA_SEEDS:
+            raise ValueError(f"Job.world {self.world} is reserved for {RESERVED_DATA_SEEDS[self.world]}")
 
 
 @dataclass
@@ -71,8 +105,20 @@ def _dataset(job: Job) -> DatasetConfig:
 
     from hydra_env.world.scenario import ScenarioConfig
 
-    return DatasetConfig(seed=BENCH_DATA_SEED, num_sequences=job.seed + 1, num_frames=job.frames,
+    return DatasetConfig(seed=job.world, num_sequences=job.seed + 1, num_frames=job.frames,
                          domains=("d0", "d1", "d2"), scenario=replace(ScenarioConfig(), **dict(job.scenario)))
+
+
+def reset_seed(job: Job) -> int:
+    """The env's ``reset`` seed of ``job`` (agents drawn, pose-noise draws).
+
+    The first world keeps the sequence index (so ``--worlds 1`` replays the bench's earlier
+    episodes exactly); other worlds derive theirs from (world, seed), so their noise draws are
+    independent of the first world's rather than the same stream on other scenes.
+    """
+    if job.world == BENCH_DATA_SEED:
+        return job.seed
+    return int(np.random.SeedSequence([job.world, job.seed]).generate_state(1, dtype=np.uint32)[0])
 
 
 def run_job(job: Job) -> list[EpisodeResult]:
@@ -86,7 +132,7 @@ def run_job(job: Job) -> list[EpisodeResult]:
         policy = spec.build()
         result = EpisodeResult(job, spec.name)
         t0 = time.perf_counter()
-        obs, infos = env.reset(seed=job.seed, options={"sequence": job.seed})
+        obs, infos = env.reset(seed=reset_seed(job), options={"sequence": job.seed})
         policy.reset(env)
         while env.agents:
             kinds = {a: infos[a]["truth"]["kind"] for a in env.agents if a != "ego"}
