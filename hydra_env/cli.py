@@ -85,13 +85,41 @@ def _train_and_save(config, args: argparse.Namespace, command: str) -> None:  # 
 
 
 def _cmd_train_collaborative(args: argparse.Namespace, name: str) -> int:
+    """The ego's collaborative model: optional joint fine-tuning of detector + fusion net
+    (``--collab-steps``, 0 skips it), then the fusion net and fused head trained on cached maps of
+    the frozen detector (``--fusion-steps``); both stages save to the zoo."""
+    from hydra_env.perception import zoo
+
+    if args.arch != "pointpillars":
+        raise ValueError(f"--collaborative trains the ego's PointPillars fusion model; got --arch {args.arch}")
+    single, joint = _detector_commands(zoo.card(name, args.zoo_dir).training_command)
+    if args.collab_steps > 0:
+        joint = [_train_joint(args, name, single)]
+    _train_fusion_stage(args, name, " && ".join([single, *joint]))
+    print(f"saved {name} with its fusion net to the zoo")
+    return 0
+
+
+def _detector_commands(chain: str) -> tuple[str, list[str]]:
+    """Split a card's training command into the single-agent command and the joint fine-tuning
+    commands that produced its detector (fusion-only stages dropped; a joint stage recorded before
+    ``--fusion-steps`` existed gets ``--fusion-steps 0``, which is what it did)."""
+    parts = chain.split(" && ")
+    joint = []
+    for part in parts[1:]:
+        if "--collaborative" not in part or "--collab-steps 0" in part:
+            continue
+        joint.append(part if "--fusion-steps" in part else part + " --fusion-steps 0")
+    return parts[0], joint
+
+
+def _train_joint(args: argparse.Namespace, name: str, previous: str) -> str:
+    """Joint fine-tuning of the detector with a fusion net; saves the new detector; returns its command."""
     from hydra_env.perception import zoo
     from hydra_env.perception.collaborative import CollabTrainConfig, train_collaborative
     from hydra_env.perception.samples import collect_samples
     from hydra_env.perception.train import TrainConfig, evaluate_detector
 
-    if args.arch != "pointpillars":
-        raise ValueError(f"--collaborative trains the ego's PointPillars fusion model; got --arch {args.arch}")
     cfg = CollabTrainConfig(base=name, domain=args.domain, steps=args.collab_steps, seed=args.seed,
                             out_dir=str(args.out_dir))
     model, metrics, _ = train_collaborative(cfg, progress=not args.quiet)
@@ -100,12 +128,34 @@ def _cmd_train_collaborative(args: argparse.Namespace, name: str) -> int:
     single = evaluate_detector(model.detector, val)
     print(f"{name} after joint training, single-agent (held-out)\n{single}")
     command = (f"hydra-env train --arch pointpillars --domain {args.domain} --seed {args.seed} --collaborative "
-               f"--collab-steps {args.collab_steps}")
-    previous = zoo.card(name, args.zoo_dir)
-    zoo.save(model, single.as_dict(), previous.training_command + " && " + command, root=args.zoo_dir,
+               f"--collab-steps {args.collab_steps} --fusion-steps 0")
+    zoo.save(model, single.as_dict(), previous + " && " + command, root=args.zoo_dir,
              collaborative={"training_command": command, **metrics})
-    print(f"saved {name} with its fusion net to the zoo")
-    return 0
+    return command
+
+
+def _train_fusion_stage(args: argparse.Namespace, name: str, detector_command: str) -> str:
+    """Fusion net + fused head on the frozen zoo detector ``name`` (skipped with --fusion-steps 0)."""
+    from hydra_env.perception import zoo
+    from hydra_env.perception.train_fusion import FusionTrainConfig, train_fusion
+
+    if args.fusion_steps == 0:
+        return ""
+    cfg = FusionTrainConfig(base=name, domain=args.domain, steps=args.fusion_steps, seed=args.seed,
+                            weighting=args.fusion_weighting, out_dir=str(args.out_dir),
+                            max_minutes=args.fusion_max_minutes)
+    model, metrics, run = train_fusion(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
+    if metrics["steps_done"] < cfg.steps:
+        print(f"stopped after {metrics['steps_done']} of {cfg.steps} steps (--fusion-max-minutes); "
+              f"rerun the same command to resume from {run}")
+        return ""
+    command = (f"hydra-env train --arch pointpillars --domain {args.domain} --seed {args.seed} --collaborative "
+               f"--collab-steps 0 --fusion-steps {args.fusion_steps} --fusion-weighting {args.fusion_weighting}")
+    card = zoo.card(name, args.zoo_dir)
+    zoo.save(model, card.validation_ap, detector_command + " && " + command, root=args.zoo_dir,
+             collaborative={"training_command": command, "fusion_options": dict(model.fusion_options),
+                            "frozen_detector": True, **metrics})
+    return command
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -177,6 +227,7 @@ def _train_zoo_parallel(args: argparse.Namespace, names: Sequence[str]) -> int:
     threads = max(1, (os.cpu_count() or 1) // len(lanes))
     passthrough = [*(["--steps", str(args.steps)] if args.steps else []), "--batch-size", str(args.batch_size), "--train-sequences",
                    str(args.train_sequences), "--out-dir", str(args.out_dir), "--collab-steps", str(args.collab_steps),
+                   "--fusion-steps", str(args.fusion_steps), "--fusion-weighting", args.fusion_weighting,
                    "--quiet", *(["--no-resume"] if args.no_resume else []),
                    *(["--zoo-dir", str(args.zoo_dir)] if args.zoo_dir is not None else [])]
     procs = []
@@ -239,7 +290,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     noises = args.noise if args.noise is not None else exp.noises
     seeds, frames = args.seeds or exp.seeds, args.frames or exp.frames
     worlds = args.worlds or exp.worlds
-    jobs = build_jobs(presets, policies, noises, seeds, frames, worlds=worlds)
+    from hydra_env.bench.runner import world_seeds
+
+    world_seeds(worlds, args.first_world)  # a clear error before any work
+    jobs = build_jobs(presets, policies, noises, seeds, frames, worlds=worlds, first_world=args.first_world)
     command = "hydra-env " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.command_line is None else args.command_line
     print(f"bench {exp.name}: {len(jobs)} episodes x {len(policies)} policies ({', '.join(presets)}; noise "
           f"{', '.join(f'{n:g}' for n in noises)}; {worlds} worlds x {seeds} seeds x {frames} frames) on "
@@ -315,10 +369,18 @@ def _add_training_options(p: argparse.ArgumentParser, per_model_steps: bool = Fa
 
 
 def _add_collab_steps(p: argparse.ArgumentParser) -> None:
-    from hydra_env.perception.train_config import COLLAB_STEPS
+    from hydra_env.perception.train_config import COLLAB_STEPS, FUSION_STEPS, FUSION_WEIGHTING
 
-    p.add_argument("--collab-steps", type=_positive_int, default=COLLAB_STEPS,
-                   help=f"steps of the joint training with the fusion net (default {COLLAB_STEPS})")
+    p.add_argument("--collab-steps", type=_non_negative_int, default=COLLAB_STEPS,
+                   help=f"steps of the joint training of detector and fusion net; 0 keeps the zoo detector "
+                   f"(default {COLLAB_STEPS})")
+    p.add_argument("--fusion-steps", type=_non_negative_int, default=FUSION_STEPS,
+                   help=f"steps of the fusion net + fused head on cached maps of the frozen detector; 0 skips "
+                   f"(default {FUSION_STEPS})")
+    p.add_argument("--fusion-weighting", choices=("sigmoid", "logit", "max"), default=FUSION_WEIGHTING,
+                   help=f"how the pyramid fusion weighs agents per cell (default {FUSION_WEIGHTING})")
+    p.add_argument("--fusion-max-minutes", type=float, default=None,
+                   help="stop the fusion stage with a checkpoint after this many minutes (rerun to resume)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -371,8 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--name", default="", help="run / model name (default e.g. pp-d0-s0)")
     train.add_argument("--save-to-zoo", action="store_true", help="save the trained model into the zoo")
     train.add_argument("--collaborative", action="store_true",
-                       help="fine-tune the zoo model NAME jointly with a fresh pyramid fusion net on multi-agent "
-                       "samples and save both to the zoo (the ego's collaborative model)")
+                       help="the ego's collaborative model of zoo model NAME: --collab-steps of joint fine-tuning "
+                       "(detector + fusion net; 0 keeps the zoo detector), then --fusion-steps of the fusion net and "
+                       "fused head on cached maps of the frozen detector; saves to the zoo")
     _add_collab_steps(train)
     _add_training_options(train)
     train.set_defaults(func=_cmd_train)
@@ -404,6 +467,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="policy names (no_fusion late intermediate metadata coalign hydra ...), NAME(k=v) or "
                             "module:Class(k=v)")
     bench.add_argument("--noise", type=_csv(float), default=None, help="comma-separated pose noise sigmas (0,0.4)")
+    bench.add_argument("--first-world", type=_non_negative_int, default=4242,
+                       help="dataset seed of the first world (default 4242, the bench's; 7001 plays the held-out "
+                       "worlds 7001, 7002, ... on which docs/results.md checks the acceptance figures)")
     bench.add_argument("--worlds", type=_worlds, default=None,
                        help="world seeds per setting: dataset seeds 4242, 4243, ... (default: the experiment's, "
                             "5 for main); must not reach a training or tuning seed")

@@ -48,13 +48,14 @@ __all__ = ["CollaborativeModel", "GroupSample", "CollabTrainConfig", "adds_objec
 class CollaborativeModel(nn.Module):
     """Detector (shared with homogeneous collaborators) + PyramidFusion + fused CenterHead."""
 
-    def __init__(self, detector: Detector) -> None:
+    def __init__(self, detector: Detector, fusion_options: dict | None = None) -> None:
         super().__init__()
         if detector.info.arch != "pointpillars":
             raise ValueError(f"the ego's collaborative model is built on PointPillars; got {detector.info.arch!r}")
         self.detector = detector
         grid = detector.info.feature_grid
-        self.fusion = PyramidFusion(detector.info.feature_channels, grid)
+        self.fusion_options = dict(fusion_options or {})
+        self.fusion = PyramidFusion(detector.info.feature_channels, grid, **self.fusion_options)
         self.fused_head = CenterHead(self.fusion.out_channels, grid)
 
     @property
@@ -69,9 +70,14 @@ class CollaborativeModel(nn.Module):
         was_training = self.training
         self.eval()
         features = torch.cat([self.detector.encode(p)[None] for p in points])
+        self.warm_start_from_maps(features)
+        self.train(was_training)
+
+    @torch.no_grad()
+    def warm_start_from_maps(self, features: torch.Tensor) -> None:
+        """:meth:`warm_start` from encoder maps ``(N, C, H, W)`` already computed."""
         self.fusion.init_identity(features)
         self.fused_head.load_state_dict(self.detector.head.state_dict())
-        self.train(was_training)
 
     def fused_outputs(self, features: list[torch.Tensor], rel_poses: list[np.ndarray]) -> tuple[torch.Tensor, list]:
         """Training path: per sample ``features (N, C, H, W)`` (ego first, each in its own frame) and

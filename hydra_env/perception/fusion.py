@@ -186,7 +186,8 @@ class PyramidFusion(nn.Module):
     Constructor: ``in_channels`` and ``grid`` are the ego encoder's feature channels and grid
     (PointPillars: 64, 0.8 m cells); ``channels``, ``strides``, ``blocks`` give each scale's width,
     stride and number of residual blocks (scale 0 must have stride 1; its blocks are depthwise
-    only); ``weighting`` picks HEAL's ``softmax(sigmoid(logit))`` or ``softmax(logit)``;
+    only); ``weighting`` picks HEAL's ``softmax(sigmoid(logit))``, ``softmax(logit)`` or ``max``
+    (F-Cooper's per-cell maxout over agents; the confidence maps then only serve the loss);
     ``confidence_prior`` sets the confidence heads' initial foreground probability.
     """
 
@@ -197,7 +198,7 @@ class PyramidFusion(nn.Module):
         channels: Sequence[int] = (64, 64, 96),
         strides: Sequence[int] = (1, 2, 4),
         blocks: Sequence[int] = (0, 1, 1),
-        weighting: Literal["sigmoid", "logit"] = "sigmoid",
+        weighting: Literal["sigmoid", "logit", "max"] = "sigmoid",
         confidence_prior: float = 0.1,
     ) -> None:
         super().__init__()
@@ -298,6 +299,9 @@ class PyramidFusion(nn.Module):
             mb = None if m is None else m.to(xb.dtype)
             if mb is not None and stride > 1:
                 mb = F.max_pool2d(mb, stride)  # a coarse cell is valid if any of its cells is
+            if self.weighting == "max":  # features are >= 0 (ReLU), invalid cells read 0
+                out.append((xb if mb is None else xb * mb).amax(dim=0, keepdim=True))
+                continue
             out.append(weighted_agent_sum(xb, self.agent_weights(lb, mb)))
         return out[0] if len(out) == 1 else torch.cat(out)
 
@@ -341,8 +345,8 @@ def _check_pyramid(in_channels: int, grid: BEVGrid, channels: Sequence[int], str
         raise ValueError(f"PyramidFusion: strides must start at 1 and each divide the next; got {strides}")
     for s in strides:
         grid.downsample(s)  # raises if the stride does not divide the grid
-    if weighting not in ("sigmoid", "logit"):
-        raise ValueError(f"PyramidFusion: weighting must be 'sigmoid' or 'logit'; got {weighting!r}")
+    if weighting not in ("sigmoid", "logit", "max"):
+        raise ValueError(f"PyramidFusion: weighting must be 'sigmoid', 'logit' or 'max'; got {weighting!r}")
 
 
 def foreground_loss(

@@ -7,12 +7,16 @@ from typing import Any
 
 from hydra_env.data.synthetic import DatasetConfig
 
-__all__ = ["COLLAB_STEPS", "TrainConfig", "TRAIN_DATA_SEED", "VAL_DATA_SEED"]
+__all__ = ["COLLAB_STEPS", "FUSION_STEPS", "FUSION_WEIGHTING", "TrainConfig", "TRAIN_DATA_SEED", "VAL_DATA_SEED"]
 
 TRAIN_DATA_SEED = 1000
 """Dataset seed of the training split (every model of one domain sees the same scenes)."""
 COLLAB_STEPS = 800
 """Default steps of the ego's joint training with its fusion net (``--collab-steps``)."""
+FUSION_STEPS = 3000
+"""Default steps of the fusion net on the frozen detector's cached maps (``--fusion-steps``)."""
+FUSION_WEIGHTING = "sigmoid"
+"""Default per-cell agent weighting of the pyramid fusion (``--fusion-weighting``)."""
 VAL_DATA_SEED = 9000
 """Dataset seed of the held-out validation split (scenarios never seen in training)."""
 

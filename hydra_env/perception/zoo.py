@@ -154,7 +154,7 @@ def load_collaborative(name: str = "pp-d0-s0", root: str | os.PathLike[str] | No
     meta, state, path = _verified_state(name, zoo_root(root))
     if meta.collaborative is None or not any(k.startswith(_COLLAB_PREFIXES) for k in state):
         raise ZooError(f"zoo model {name!r} ships no fusion net (train it with `hydra-env train-collab`): {path}")
-    model = CollaborativeModel(Detector(meta.info))
+    model = CollaborativeModel(Detector(meta.info), dict(meta.collaborative.get("fusion_options", {})))
     _load_into(model, {(k if k.startswith(_COLLAB_PREFIXES) else f"detector.{k}"): v for k, v in state.items()},
                name, path)
     return model.eval()

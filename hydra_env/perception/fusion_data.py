@@ -1,0 +1,142 @@
+"""Cached feature maps of whole frames, and collaboration groups drawn from them (fusion training).
+
+Training the ego's fusion net with a frozen encoder needs each agent's BEV map of a frame only
+once: :func:`cache_frames` encodes every agent of every chosen frame with the frozen detector
+(float16 maps, about 1.8 MB each at 64 x 120 x 120) and keeps the agent's own boxes for late-fusion
+comparisons. A :class:`FusionGroup` is then just indices (frame, ego, collaborators): thousands of
+distinct groups come from a few hundred encoded frames, and a training step costs the fusion net
+and the head only, not LiDAR casting and the encoder (about 10x cheaper than the joint training
+of :mod:`hydra_env.perception.collaborative`).
+
+The group's ground truth follows the env's rule (``DESIGN.md``): objects inside the ego's grid hit
+by at least ``min_points`` returns of any group member, the ego's own vehicle excluded, boxes from
+clean poses in the ego frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from hydra_env.data.synthetic import DatasetConfig, SyntheticDataset
+from hydra_env.geometry.transforms import se2_inverse, se2_relative, transform_boxes
+from hydra_env.perception.detector import Detector
+from hydra_env.perception.grid import base_frame_points, crop_to_range
+from hydra_env.perception.types import Detections
+
+__all__ = ["CachedFrame", "FusionGroup", "cache_frames", "draw_groups", "group_truth", "neighbours"]
+
+
+@dataclass(frozen=True, eq=False)
+class CachedFrame:
+    """Every agent of one frame: true world poses ``(A, 3)``, frozen-encoder maps ``(A, C, H, W)``
+    float16, each agent's own detections (its frame), and the objects with per-agent hit counts."""
+
+    poses: np.ndarray
+    maps: torch.Tensor
+    detections: tuple[Detections, ...]
+    agent_ids: np.ndarray
+    agent_types: np.ndarray  # (A,) "cav" or "rsu"
+    object_boxes: np.ndarray  # (N, 7) world frame
+    object_labels: np.ndarray  # (N,)
+    object_ids: np.ndarray  # (N,)
+    counts: np.ndarray  # (A, N) LiDAR returns of each agent on each object
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.poses)
+
+
+@dataclass(frozen=True)
+class FusionGroup:
+    """An ego and its collaborators, as agent indices of cached frame ``frame``."""
+
+    frame: int
+    ego: int
+    collaborators: tuple[int, ...]
+
+
+@torch.no_grad()
+def cache_frames(config: DatasetConfig, detector: Detector, domain: str, frame_stride: int = 3,
+                 score_threshold: float = 0.1, progress: bool = True) -> list[CachedFrame]:
+    """Encode every agent of every ``frame_stride``-th frame of ``config``'s sequences with ``detector``."""
+    if domain not in config.domains:
+        raise ValueError(f"cache_frames: domain {domain!r} is not among the dataset's domains {config.domains}")
+    dataset = SyntheticDataset(config)
+    grid = detector.info.feature_grid
+    detector.eval()
+    out: list[CachedFrame] = []
+    index = [(s, t) for s in range(dataset.num_sequences) for t in range(0, dataset.num_frames, frame_stride)]
+    for s, t in tqdm(index, desc="encode frames", unit="frame", disable=not progress):
+        frame = dataset.frame(s, t)
+        maps, dets = [], []
+        for a in range(frame.num_agents):
+            points = crop_to_range(base_frame_points(frame.scan(a, domain).points, frame.agent_sensor_heights[a]), grid)
+            f = detector.encode(points)
+            maps.append(f.to(torch.float16))
+            dets.append(detector.decode(f, score_threshold))
+        counts = np.stack([frame.object_point_counts([a], domain) for a in range(frame.num_agents)])
+        out.append(CachedFrame(frame.agent_poses.copy(), torch.stack(maps), tuple(dets), frame.agent_ids.copy(), frame.agent_types.copy(),
+                               frame.object_boxes.copy(), frame.object_labels.astype(np.int64), frame.object_ids.copy(),
+                               counts))
+    return out
+
+
+def neighbours(frame: CachedFrame, ego: int, comm_range: float) -> np.ndarray:
+    """Agent indices other than ``ego`` within ``comm_range`` metres of it."""
+    d = np.hypot(*(frame.poses[:, :2] - frame.poses[ego, :2]).T)
+    near = np.flatnonzero(d <= comm_range)
+    return near[near != ego]
+
+
+def draw_groups(frames: Sequence[CachedFrame], rng: np.random.Generator, count: int, max_collaborators: int = 3,
+                comm_range: float = 70.0, alone_fraction: float = 0.1,
+                exactly: int | None = None, cav_ego: bool = False) -> list[FusionGroup]:
+    """``count`` random groups: a random ego of a random frame with ``k`` random neighbours in range,
+    ``k`` uniform in ``1..min(max_collaborators, neighbours)`` (``exactly`` fixes it; egos with
+    fewer neighbours are redrawn), and ``k = 0`` (the ego alone) with probability ``alone_fraction``.
+    ``cav_ego`` draws egos among vehicles only (the env's ego is a CAV; training also uses RSUs)."""
+    if not frames:
+        raise ValueError("draw_groups: no frames")
+    out: list[FusionGroup] = []
+    attempts = 0
+    while len(out) < count:
+        attempts += 1
+        if attempts > 100 * count + 1000:
+            raise ValueError(f"draw_groups: could not find {count} groups with {exactly} collaborators in range")
+        fi = int(rng.integers(len(frames)))
+        frame = frames[fi]
+        ego = int(rng.integers(frame.num_agents))
+        if cav_ego and frame.agent_types[ego] != "cav":
+            continue
+        near = neighbours(frame, ego, comm_range)
+        if exactly is not None:
+            if len(near) < exactly:
+                continue
+            k = exactly
+        elif rng.random() < alone_fraction or len(near) == 0:
+            k = 0
+        else:
+            k = int(rng.integers(1, min(max_collaborators, len(near)) + 1))
+        chosen = tuple(sorted(int(a) for a in rng.choice(near, size=k, replace=False))) if k else ()
+        out.append(FusionGroup(fi, ego, chosen))
+    return out
+
+
+def group_truth(frame: CachedFrame, group: FusionGroup, grid, min_points: int = 1) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+    """Ground truth of ``group`` in the ego frame: ``(boxes (K, 7), labels (K,))``."""
+    members = [group.ego, *group.collaborators]
+    seen = (frame.counts[members] >= min_points).any(axis=0)
+    seen &= frame.object_ids != frame.agent_ids[group.ego]
+    boxes = transform_boxes(frame.object_boxes, se2_inverse(frame.poses[group.ego]))
+    keep = seen & grid.contains_xy(boxes[:, :2])
+    return boxes[keep], frame.object_labels[keep]
+
+
+def relative_poses(frame: CachedFrame, group: FusionGroup) -> np.ndarray:
+    """``(k, 3)`` true poses of the collaborators in the ego frame."""
+    return np.array([se2_relative(frame.poses[group.ego], frame.poses[a]) for a in group.collaborators]).reshape(-1, 3)
