@@ -204,8 +204,18 @@ class Perception:
 
     @torch.no_grad()
     def ego_alone(self, sequence: int, index: int, domain: str) -> Detections:
-        """Stage 1 with no intermediate collaborator: the ego's map through its fused path."""
-        return self.cache.get(("ego_alone", sequence, index, domain),
+        """Stage 1 with no intermediate collaborator: the ego's own detector (its message's boxes).
+
+        Nothing is fused, so the ego decodes its map with the head its detector was trained with,
+        as the paper's no-fusion and late-fusion baselines do; the fused path alone measured 0.03-0.05
+        AP@0.5 below it (``docs/benchmarks.md``), and routing the ego alone through it made LATE and
+        no fusion look worse than they are."""
+        return self.message(sequence, index, 0, self.ego_info.name, domain).detections
+
+    @torch.no_grad()
+    def fused_alone(self, sequence: int, index: int, domain: str) -> Detections:
+        """The ego's map alone through its fused path (fusion net + fused head), for comparison."""
+        return self.cache.get(("fused_alone", sequence, index, domain),
                               lambda: self._fuse(sequence, index, domain, (), np.zeros((0, 3))))
 
     def _fuse(self, sequence: int, index: int, domain: str, members: Sequence[tuple[int, str, str]],
