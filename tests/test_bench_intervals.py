@@ -166,9 +166,14 @@ def test_difference_pairs() -> None:
 
 def test_world_seeds_and_their_errors() -> None:
     assert world_seeds(1) == (BENCH_DATA_SEED,) and world_seeds(3) == (4242, 4243, 4244)
-    assert world_seeds(7001 - BENCH_DATA_SEED)[-1] == 7000
-    with pytest.raises(ValueError, match=r"--worlds 2760 would play dataset seed 7001.*--worlds <= 2759"):
-        world_seeds(2760)
+    assert world_seeds(8101 - BENCH_DATA_SEED)[-1] == 8100
+    with pytest.raises(ValueError, match=r"--worlds 3860 from --first-world 4242 would play dataset seed 8101.*--worlds <= 3859"):
+        world_seeds(3860)
+    assert world_seeds(3, first=7001) == (7001, 7002, 7003)  # the held-out acceptance worlds
+    with pytest.raises(ValueError, match=r"seed 9000.*choose another --first-world"):
+        world_seeds(2, first=9000)
+    with pytest.raises(ValueError, match="--first-world must be an integer >= 0"):
+        world_seeds(2, first=-1)
     with pytest.raises(ValueError, match="--worlds must be an integer >= 1; got 0"):
         world_seeds(0)
     with pytest.raises(ValueError, match="reserved"):
@@ -180,11 +185,19 @@ def test_world_seeds_and_their_errors() -> None:
     assert reset_seed(first) == 2 and reset_seed(other) != 2  # world 4242 replays the bench's old episodes
 
 
+def test_fusion_experiment_plays_one_to_three_homogeneous_collaborators() -> None:
+    jobs = build_jobs(["homogeneous"], ["late", "intermediate"], [0.0], seeds=1, frames=3, worlds=2, first_world=7001)
+    assert [(j.world, j.tag) for j in jobs] == [(w, f"k={k}") for w in (7001, 7002) for k in (1, 2, 3)]
+    for j in jobs:
+        churn = dict(j.overrides)["churn"]
+        assert [s.model for s in churn.initial] == ["pp-d0-s0"] * int(j.tag[2:]) and not churn.leave_out_of_range
+
+
 def test_worlds_flag_parsing(capsys: pytest.CaptureFixture[str]) -> None:
     parser = build_parser()
     assert parser.parse_args(["bench", "--worlds", "3"]).worlds == 3
     assert parser.parse_args(["bench"]).worlds is None  # the experiment's default
-    for bad, message in (("0", "--worlds must be an integer >= 1"), ("3000", "dataset seed 7001"),
+    for bad, message in (("0", "--worlds must be an integer >= 1"), ("4000", "dataset seed 8101"),
                          ("two", "expected an integer")):
         with pytest.raises(SystemExit):
             parser.parse_args(["bench", "--worlds", bad])

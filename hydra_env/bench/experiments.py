@@ -7,6 +7,8 @@
 * ``scalability``: HyDRA and late fusion with 1..8 H_P collaborators: AP and per-step time;
 * ``threshold``: HyDRA over a sweep of ``tau`` (and ``sigma``): AP and routing accuracy;
 * ``churn``: every policy on the ``churn`` preset;
+* ``fusion``: ego + 1, 2, 3 H_P (``homogeneous``): intermediate vs late fusion of the same
+  homogeneous agents, clean and at 0.4 (what makes feature fusion worth choosing);
 * ``router``: the learned (PPO) router beside HyDRA and the baselines on ``latent``, ``arch``,
   ``churn`` and ``heldout`` (E_P + H_P + two X_P of sensor domain d2, the kind the shipped router
   never saw in training).
@@ -25,7 +27,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hydra_env.bench.policies import PolicySpec, parse_policy
-from hydra_env.bench.runner import Job, world_seeds
+from hydra_env.bench.runner import BENCH_DATA_SEED, Job, world_seeds
 
 __all__ = ["EXPERIMENTS", "Experiment", "build_jobs"]
 
@@ -61,6 +63,8 @@ EXPERIMENTS: dict[str, Experiment] = {
     "threshold": Experiment("threshold", ("latent", "arch"), THRESHOLD_POLICIES, (0.0,), 5, 1, 15,
                             "HyDRA over tau and sigma: AP and routing accuracy"),
     "churn": Experiment("churn", ("churn",), MAIN_POLICIES, (0.0, 0.4), 5, 1, 30, "agents arriving and leaving"),
+    "fusion": Experiment("fusion", ("homogeneous",), ("no_fusion", "late", "intermediate"), (0.0, 0.4), 5, 1, 20,
+                         "ego + 1, 2, 3 H_P: intermediate vs late fusion of the same agents"),
     "router": Experiment("router", ("latent", "arch", "churn", "heldout"),
                          ("no_fusion", "late", "intermediate", "coalign", "hydra", "learned"), (0.0, 0.4), 5, 1, 20,
                          "learned router vs HyDRA and baselines, incl. a setting held out of its training"),
@@ -71,7 +75,7 @@ HELDOUT_KINDS = ("pp-d0-s0", "pp-d2-s2", "pp-d2-s2")
 
 
 def build_jobs(presets: Sequence[str], policies: Sequence[str], noises: Sequence[float], seeds: int,
-               frames: int, max_collaborators: int = 8, worlds: int = 1) -> list[Job]:
+               frames: int, max_collaborators: int = 8, worlds: int = 1, first_world: int = BENCH_DATA_SEED) -> list[Job]:
     """Jobs of every (preset, noise, world, seed): ``worlds`` world seeds (:func:`world_seeds`,
     ``ValueError`` on a reserved seed) x ``seeds`` sequences each; preset ``scalability`` expands to
     1..max_collaborators H_P agents."""
@@ -79,7 +83,7 @@ def build_jobs(presets: Sequence[str], policies: Sequence[str], noises: Sequence
     jobs = []
     for preset in presets:
         for noise in noises:
-            for world in world_seeds(worlds):
+            for world in world_seeds(worlds, first_world):
                 for seed in range(seeds):
                     jobs.extend(_setting_jobs(preset, float(noise), world, seed, frames, specs, max_collaborators))
     return jobs
@@ -92,6 +96,8 @@ def _setting_jobs(preset: str, noise: float, world: int, seed: int, frames: int,
         return _scalability_jobs(noise, world, seed, frames, specs, max_collaborators)
     if preset == "heldout":
         return [_heldout_job(noise, world, seed, frames, specs)]
+    if preset == "homogeneous":
+        return _homogeneous_jobs(noise, world, seed, frames, specs)
     return [Job(preset, noise, seed, frames, specs, world=world)]
 
 
@@ -115,4 +121,21 @@ def _scalability_jobs(noise: float, world: int, seed: int, frames: int, specs: t
         out.append(Job("latent", noise, seed, frames, specs, overrides=(("churn", churn), ("comm_range", 120.0)),
                        tag=f"k={k}", scenario=(("num_cavs", (k_max + 2, k_max + 2)), ("num_rsus", (2, 2))),
                        world=world))
+    return out
+
+
+HOMOGENEOUS_COUNTS = (1, 2, 3)
+"""Collaborator counts of the ``homogeneous`` setting (ego + k H_P, the paper's training range)."""
+
+
+def _homogeneous_jobs(noise: float, world: int, seed: int, frames: int, specs: tuple[PolicySpec, ...]) -> list[Job]:
+    """Ego + k H_P for k in :data:`HOMOGENEOUS_COUNTS` in the bench's ordinary worlds: where
+    intermediate fusion of homogeneous agents must beat their late fusion."""
+    from hydra_env.config import AgentSpec, ChurnConfig, PoseNoise
+
+    out = []
+    for k in HOMOGENEOUS_COUNTS:
+        churn = ChurnConfig(initial=(AgentSpec("pp-d0-s0"),) * k, leave_out_of_range=False,
+                            pose_noise=PoseNoise.sigma(noise))
+        out.append(Job("latent", noise, seed, frames, specs, overrides=(("churn", churn),), tag=f"k={k}", world=world))
     return out

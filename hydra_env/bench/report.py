@@ -201,6 +201,16 @@ def difference_records(summary: dict[str, Any]) -> list[dict[str, Any]]:
     return records
 
 
+def per_world_records(results: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
+    """Total AP at every IoU of each (preset, noise, tag, policy) in each world, pooled over that
+    world's episodes: the per-world spread behind the pooled figures."""
+    from hydra_env.bench.runner import accumulate
+
+    tables = accumulate(results, lambda r: (r.job.preset, r.job.noise, r.job.tag, r.policy, r.job.world))
+    return [{"preset": k[0], "noise": k[1], "tag": k[2], "policy": k[3], "world": k[4],
+             **{f"ap@{iou:g}": t.get(iou) for iou in t.iou_thresholds}} for k, t in sorted(tables.items())]
+
+
 def _write_csv(path: Path, records: list[dict[str, Any]], fields: Sequence[str]) -> None:
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(fields))
@@ -214,7 +224,7 @@ def write_outputs(results: Sequence[EpisodeResult], out: Path, command: str = ""
     returns the summary."""
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(results, resamples)
-    records, diffs = ap_records(summary), difference_records(summary)
+    records, diffs, per_world = ap_records(summary), difference_records(summary), per_world_records(results)
     _write_csv(out / "results.csv", records,
                ["preset", "noise", "tag", "policy", "iou", "class", "ap", "ap_low", "ap_high"])
     _write_csv(out / "differences.csv", diffs,
@@ -229,6 +239,7 @@ def write_outputs(results: Sequence[EpisodeResult], out: Path, command: str = ""
         "jobs": list(jobs.values()),
         "ap": records,
         "differences": diffs,
+        "per_world": per_world,
         "step_ms_median": [{"preset": k[0], "noise": k[1], "tag": k[2], "policy": k[3], "ms": v}
                            for k, v in summary["step_ms"].items()],
         "routing_accuracy": summary["routing_accuracy"],

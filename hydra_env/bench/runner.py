@@ -26,7 +26,7 @@ from hydra_env.data.synthetic import DatasetConfig
 from hydra_env.metrics import APTable, DetectionAccumulator
 from hydra_env.perception.train_config import TRAIN_DATA_SEED, VAL_DATA_SEED  # torch-free
 
-__all__ = ["BENCH_DATA_SEED", "RESERVED_DATA_SEEDS", "EpisodeResult", "Job", "StepRecord", "accumulate",
+__all__ = ["BENCH_DATA_SEED", "HELDOUT_WORLD_SEEDS", "RESERVED_DATA_SEEDS", "EpisodeResult", "Job", "StepRecord", "accumulate",
            "reset_seed", "run_job", "run_jobs", "world_seeds"]
 
 BENCH_DATA_SEED = 4242
@@ -36,25 +36,32 @@ RESERVED_DATA_SEEDS: dict[int, str] = {
     0: "the router's training (policies/train_router.py data_seed) and the env's default dataset",
     TRAIN_DATA_SEED: "the detectors' training split (TRAIN_DATA_SEED)",
     VAL_DATA_SEED: "the detectors' validation split (VAL_DATA_SEED)",
-    **{s: "held-out tuning seeds 7001..7010" for s in range(7001, 7011)},
+    **{s: "the calibration of AG-PGO's anchor_std (worlds 8101..8103)" for s in range(8101, 8104)},
 }
-"""Dataset seeds the bench must never play: models were trained, validated or tuned on them."""
+"""Dataset seeds the bench must never play: models were trained, validated or calibrated on them."""
+
+HELDOUT_WORLD_SEEDS = tuple(range(7001, 7011))
+"""World seeds no model or operator was tuned on, where ``docs/results.md`` checks the acceptance
+figures (``hydra-env bench --first-world 7001``); the default bench worlds (4242, ...) are others."""
 
 
-def world_seeds(worlds: int) -> tuple[int, ...]:
-    """Dataset seeds of ``worlds`` bench worlds: ``BENCH_DATA_SEED + w`` for ``w < worlds``.
+def world_seeds(worlds: int, first: int = BENCH_DATA_SEED) -> tuple[int, ...]:
+    """Dataset seeds of ``worlds`` bench worlds: ``first + w`` for ``w < worlds``.
 
-    Raises ``ValueError`` (naming ``--worlds``) when ``worlds < 1`` or when a world would reuse a
-    seed of :data:`RESERVED_DATA_SEEDS` (results there would not be held out).
+    Raises ``ValueError`` (naming ``--worlds`` / ``--first-world``) when ``worlds < 1`` or when a
+    world would reuse a seed of :data:`RESERVED_DATA_SEEDS` (results there would not be held out).
     """
     if isinstance(worlds, bool) or not isinstance(worlds, (int, np.integer)) or worlds < 1:
         raise ValueError(f"--worlds must be an integer >= 1; got {worlds!r}")
-    seeds = tuple(BENCH_DATA_SEED + w for w in range(int(worlds)))
+    if isinstance(first, bool) or not isinstance(first, (int, np.integer)) or first < 0:
+        raise ValueError(f"--first-world must be an integer >= 0; got {first!r}")
+    seeds = tuple(int(first) + w for w in range(int(worlds)))
     clash = [s for s in seeds if s in RESERVED_DATA_SEEDS]
     if clash:
-        limit = clash[0] - BENCH_DATA_SEED
-        raise ValueError(f"--worlds {worlds} would play dataset seed {clash[0]}, reserved for "
-                         f"{RESERVED_DATA_SEEDS[clash[0]]}; use --worlds <= {limit}")
+        limit = clash[0] - first
+        hint = f"use --worlds <= {limit}" if limit > 0 else "choose another --first-world"
+        raise ValueError(f"--worlds {worlds} from --first-world {first} would play dataset seed {clash[0]}, reserved "
+                         f"for {RESERVED_DATA_SEEDS[clash[0]]}; {hint}")
     return seeds
 
 
