@@ -193,8 +193,9 @@ def _cmd_train_zoo(args: argparse.Namespace) -> int:
 
 
 _TRAIN_COST = {"pointpillars": 1.0, "second": 1.3, "voxelnet": 1.1}
-"""Relative training time per 2000 steps by architecture (measured), to balance parallel lanes; the
-joint fusion training of a collaborative model adds about 1.2 of that."""
+"""Relative training time per 2000 steps by architecture (measured), to balance parallel lanes; a
+collaborative model adds about 1.2 of that for its joint stage and 1.2 for its fusion stage (3000
+steps on cached maps, ~26 min on one thread)."""
 
 
 def _zoo_lanes(names: Sequence[str], jobs: int) -> list[list[str]]:
@@ -203,7 +204,7 @@ def _zoo_lanes(names: Sequence[str], jobs: int) -> list[list[str]]:
 
     def cost(n: str) -> float:
         spec = ZOO_SPECS[n]
-        return _TRAIN_COST[spec.arch] * (spec.steps or 2000) / 2000 + (1.2 if spec.collaborative else 0.0)
+        return _TRAIN_COST[spec.arch] * (spec.steps or 2000) / 2000 + (2.4 if spec.collaborative else 0.0)
 
     lanes: list[list[str]] = [[] for _ in range(min(jobs, len(names)))]
     load = [0.0] * len(lanes)
