@@ -13,6 +13,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from hydra_env.env.public import public_infos
 from hydra_env.env.types import Alignment, Route
 
 __all__ = ["EGO", "FusionPolicy", "RoutePolicy", "public_infos"]
@@ -29,11 +30,6 @@ class FusionPolicy(Protocol):
     def reset(self, env: Any) -> None: ...
 
     def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]: ...
-
-
-def public_infos(infos: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """``infos`` without the privileged ``truth`` of each agent (what a policy may see)."""
-    return {a: {k: v for k, v in i.items() if k != "truth"} for a, i in infos.items()}
 
 
 class RoutePolicy:

@@ -131,7 +131,7 @@ def reset_seed(job: Job) -> int:
 def run_job(job: Job) -> list[EpisodeResult]:
     """Play ``job``'s episode once per policy (in this process)."""
     import hydra_env
-    from policies.base import public_infos
+    from hydra_env.env.public import public_infos
 
     env = hydra_env.parallel_env(job.preset, pose_noise=job.noise, dataset=_dataset(job), **dict(job.overrides))
     out = []

@@ -212,12 +212,6 @@ class Perception:
         no fusion look worse than they are."""
         return self.message(sequence, index, 0, self.ego_info.name, domain).detections
 
-    @torch.no_grad()
-    def fused_alone(self, sequence: int, index: int, domain: str) -> Detections:
-        """The ego's map alone through its fused path (fusion net + fused head), for comparison."""
-        return self.cache.get(("fused_alone", sequence, index, domain),
-                              lambda: self._fuse(sequence, index, domain, (), np.zeros((0, 3))))
-
     def _fuse(self, sequence: int, index: int, domain: str, members: Sequence[tuple[int, str, str]],
               poses: np.ndarray) -> Detections:
         """The ego's collaborative path over its own map and ``members``' adapted maps at ``poses``."""

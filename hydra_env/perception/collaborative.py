@@ -192,13 +192,15 @@ class CollabTrainConfig:
     out_dir: str = "runs"
 
 
-def _noisy(poses: np.ndarray, cfg: CollabTrainConfig, rng: np.random.Generator) -> np.ndarray:
-    noise = np.column_stack([rng.normal(0, cfg.pose_noise_m, (len(poses), 2)),
-                             np.deg2rad(rng.normal(0, cfg.pose_noise_deg, len(poses)))])
+def perturb_poses(poses: np.ndarray, pos_std: float, rot_std_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """``poses (K, 3)`` plus Gaussian training noise: x, y ~ N(0, pos_std) m, yaw ~ N(0, rot_std_deg) deg."""
+    noise = np.column_stack([rng.normal(0, pos_std, (len(poses), 2)),
+                             np.deg2rad(rng.normal(0, rot_std_deg, len(poses)))])
     return poses + noise
 
 
-def _foreground(boxes: np.ndarray, grid) -> torch.Tensor:  # noqa: ANN001
+def foreground_target(boxes: np.ndarray, grid) -> torch.Tensor:  # noqa: ANN001
+    """``(1, H, W)`` binary foreground map of ``boxes`` (heatmap > 0.3): the occupancy loss's target."""
     heat = build_targets(boxes, np.zeros(len(boxes), dtype=np.int64), grid).heatmap[0]
     return torch.from_numpy((heat > 0.3).astype(np.float32))[None]
 
@@ -214,9 +216,9 @@ def collaborative_loss(model: CollaborativeModel, batch: Sequence[GroupSample], 
     for g in batch:
         per_sample.append(features[start:start + len(g.views)])
         start += len(g.views)
-    fused_out, logits = model.fused_outputs(per_sample, [_noisy(g.rel_poses, cfg, rng) for g in batch])
+    fused_out, logits = model.fused_outputs(per_sample, [perturb_poses(g.rel_poses, cfg.pose_noise_m, cfg.pose_noise_deg, rng) for g in batch])
     fused = head_loss(fused_out, collate_targets([build_targets(g.boxes, g.labels, grid) for g in batch]))
-    fg = foreground_loss(logits, torch.stack([_foreground(b, grid) for g in batch for b in g.owner_boxes]))
+    fg = foreground_loss(logits, torch.stack([foreground_target(b, grid) for g in batch for b in g.owner_boxes]))
     total = fused["total"] + 0.5 * single["total"] + fg
     return {"total": total, "fused": fused["total"].detach(), "single": single["total"].detach(), "foreground": fg.detach()}
 

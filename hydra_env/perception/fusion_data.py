@@ -28,7 +28,8 @@ from hydra_env.perception.detector import Detector
 from hydra_env.perception.grid import base_frame_points, crop_to_range
 from hydra_env.perception.types import Detections
 
-__all__ = ["CachedFrame", "FusionGroup", "cache_frames", "draw_groups", "group_truth", "neighbours"]
+__all__ = ["CachedFrame", "FusionGroup", "cache_frames", "draw_groups", "group_truth", "member_boxes", "neighbours",
+           "relative_poses"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,14 +128,24 @@ def draw_groups(frames: Sequence[CachedFrame], rng: np.random.Generator, count: 
     return out
 
 
+def _objects_in_ego_frame(frame: CachedFrame, group: FusionGroup) -> tuple[np.ndarray, np.ndarray]:
+    """Every object's box in the ego frame and the mask of objects other than the ego's own vehicle."""
+    boxes = transform_boxes(frame.object_boxes, se2_inverse(frame.poses[group.ego]))
+    return boxes, frame.object_ids != frame.agent_ids[group.ego]
+
+
 def group_truth(frame: CachedFrame, group: FusionGroup, grid, min_points: int = 1) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
     """Ground truth of ``group`` in the ego frame: ``(boxes (K, 7), labels (K,))``."""
+    boxes, not_ego = _objects_in_ego_frame(frame, group)
     members = [group.ego, *group.collaborators]
-    seen = (frame.counts[members] >= min_points).any(axis=0)
-    seen &= frame.object_ids != frame.agent_ids[group.ego]
-    boxes = transform_boxes(frame.object_boxes, se2_inverse(frame.poses[group.ego]))
-    keep = seen & grid.contains_xy(boxes[:, :2])
+    keep = (frame.counts[members] >= min_points).any(axis=0) & not_ego & grid.contains_xy(boxes[:, :2])
     return boxes[keep], frame.object_labels[keep]
+
+
+def member_boxes(frame: CachedFrame, group: FusionGroup, min_points: int = 1) -> list[np.ndarray]:
+    """Per member (ego first), the objects its own scan hits, in the ego frame (foreground targets)."""
+    boxes, not_ego = _objects_in_ego_frame(frame, group)
+    return [boxes[(frame.counts[a] >= min_points) & not_ego] for a in (group.ego, *group.collaborators)]
 
 
 def relative_poses(frame: CachedFrame, group: FusionGroup) -> np.ndarray:

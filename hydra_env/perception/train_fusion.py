@@ -34,10 +34,10 @@ from tqdm.auto import tqdm
 
 from hydra_env.data.synthetic import DatasetConfig
 from hydra_env.metrics import APTable, DetectionAccumulator
-from hydra_env.perception.collaborative import CollaborativeModel
+from hydra_env.perception.collaborative import CollaborativeModel, foreground_target, perturb_poses
 from hydra_env.perception.fusion import foreground_loss
 from hydra_env.perception.fusion_data import (CachedFrame, FusionGroup, cache_frames, draw_groups, group_truth,
-                                              relative_poses)
+                                              member_boxes, relative_poses)
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
 from hydra_env.perception.train_config import TRAIN_DATA_SEED, VAL_DATA_SEED
 from hydra_env.perception.types import Detections
@@ -97,24 +97,8 @@ class FusionTrainConfig:
 
 
 def _noisy(poses: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    if sigma == 0 or len(poses) == 0:
-        return poses
-    noise = np.column_stack([rng.normal(0, sigma, (len(poses), 2)), np.deg2rad(rng.normal(0, sigma, len(poses)))])
-    return poses + noise
-
-
-def _foreground(boxes: np.ndarray, grid) -> torch.Tensor:  # noqa: ANN001
-    heat = build_targets(boxes, np.zeros(len(boxes), dtype=np.int64), grid).heatmap[0]
-    return torch.from_numpy((heat > 0.3).astype(np.float32))[None]
-
-
-def _owner_boxes(frame: CachedFrame, group: FusionGroup, grid) -> list[np.ndarray]:  # noqa: ANN001
-    """Per member, the objects its own scan hits, in the ego frame (the foreground targets)."""
-    from hydra_env.geometry.transforms import se2_inverse, transform_boxes
-
-    world_to_ego = transform_boxes(frame.object_boxes, se2_inverse(frame.poses[group.ego]))
-    not_ego = frame.object_ids != frame.agent_ids[group.ego]
-    return [world_to_ego[(frame.counts[a] >= 1) & not_ego] for a in (group.ego, *group.collaborators)]
+    """``poses`` with pose noise ``sigma`` (m and deg); no draw at all when ``sigma`` is 0."""
+    return poses if sigma == 0 or len(poses) == 0 else perturb_poses(poses, sigma, sigma, rng)
 
 
 def fusion_batch_loss(model: CollaborativeModel, frames: Sequence[CachedFrame], batch: Sequence[FusionGroup],
@@ -127,7 +111,7 @@ def fusion_batch_loss(model: CollaborativeModel, frames: Sequence[CachedFrame], 
         feats.append(fr.maps[[g.ego, *g.collaborators]].float())
         poses.append(_noisy(relative_poses(fr, g), sigma, rng))
         targets.append(build_targets(*group_truth(fr, g, grid), grid))
-        fg.extend(_foreground(b, grid) for b in _owner_boxes(fr, g, grid))
+        fg.extend(foreground_target(b, grid) for b in member_boxes(fr, g))
     outputs, logits = model.fused_outputs(feats, poses)
     fused = head_loss(outputs, collate_targets(targets))
     fgl = foreground_loss(logits, torch.stack(fg))
