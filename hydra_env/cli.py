@@ -26,6 +26,13 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    value = float(text)
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0; got {text}")
+    return value
+
+
 def _domains(text: str) -> tuple[str, ...]:
     from hydra_env.world.domains import DOMAINS
 
@@ -43,7 +50,7 @@ def _cmd_make_dataset(args: argparse.Namespace) -> int:
     config = DatasetConfig(
         seed=args.seed, num_sequences=args.sequences, num_frames=args.frames, domains=args.domains
     )
-    index = write_dataset(SyntheticDataset(config), args.out, progress=not args.quiet)
+    index = write_dataset(SyntheticDataset(config), args.out, progress=not args.quiet, overwrite=args.overwrite)
     print(f"wrote {config.num_sequences} x {config.num_frames} frames ({', '.join(config.domains)}) -> {index}")
     return 0
 
@@ -142,7 +149,8 @@ def _train_fusion_stage(args: argparse.Namespace, name: str, detector_command: s
     if args.fusion_steps == 0:
         return ""
     cfg = FusionTrainConfig(base=name, domain=args.domain, steps=args.fusion_steps, seed=args.seed,
-                            weighting=args.fusion_weighting, out_dir=str(args.out_dir),
+                            weighting=args.fusion_weighting, residual=args.fusion_residual,
+                            head_lr_scale=args.fusion_head_lr_scale, out_dir=str(args.out_dir),
                             max_minutes=args.fusion_max_minutes)
     model, metrics, run = train_fusion(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
     if metrics["steps_done"] < cfg.steps:
@@ -150,7 +158,8 @@ def _train_fusion_stage(args: argparse.Namespace, name: str, detector_command: s
               f"rerun the same command to resume from {run}")
         return ""
     command = (f"hydra-env train --arch pointpillars --domain {args.domain} --seed {args.seed} --collaborative "
-               f"--collab-steps 0 --fusion-steps {args.fusion_steps} --fusion-weighting {args.fusion_weighting}")
+               f"--collab-steps 0 --fusion-steps {args.fusion_steps} --fusion-weighting {args.fusion_weighting} "
+               f"--{'' if args.fusion_residual else 'no-'}fusion-residual --fusion-head-lr-scale {args.fusion_head_lr_scale:g}")
     card = zoo.card(name, args.zoo_dir)
     zoo.save(model, card.validation_ap, detector_command + " && " + command, root=args.zoo_dir,
              collaborative={"training_command": command, "fusion_options": dict(model.fusion_options),
@@ -229,7 +238,8 @@ def _train_zoo_parallel(args: argparse.Namespace, names: Sequence[str]) -> int:
     passthrough = [*(["--steps", str(args.steps)] if args.steps else []), "--batch-size", str(args.batch_size), "--train-sequences",
                    str(args.train_sequences), "--out-dir", str(args.out_dir), "--collab-steps", str(args.collab_steps),
                    "--fusion-steps", str(args.fusion_steps), "--fusion-weighting", args.fusion_weighting,
-                   "--quiet", *(["--no-resume"] if args.no_resume else []),
+                   "--fusion-residual" if args.fusion_residual else "--no-fusion-residual",
+                   "--fusion-head-lr-scale", str(args.fusion_head_lr_scale), "--quiet", *(["--no-resume"] if args.no_resume else []),
                    *(["--zoo-dir", str(args.zoo_dir)] if args.zoo_dir is not None else [])]
     procs = []
     t0 = time.time()
@@ -294,7 +304,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from hydra_env.bench.runner import world_seeds
 
     world_seeds(worlds, args.first_world)  # a clear error before any work
-    jobs = build_jobs(presets, policies, noises, seeds, frames, worlds=worlds, first_world=args.first_world)
+    jobs = build_jobs(presets, policies, noises, seeds, frames, worlds=worlds, first_world=args.first_world,
+                      allow_modules=args.allow_module)
     command = "hydra-env " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if args.command_line is None else args.command_line
     print(f"bench {exp.name}: {len(jobs)} episodes x {len(policies)} policies ({', '.join(presets)}; noise "
           f"{', '.join(f'{n:g}' for n in noises)}; {worlds} worlds x {seeds} seeds x {frames} frames) on "
@@ -370,7 +381,8 @@ def _add_training_options(p: argparse.ArgumentParser, per_model_steps: bool = Fa
 
 
 def _add_collab_steps(p: argparse.ArgumentParser) -> None:
-    from hydra_env.perception.train_config import COLLAB_STEPS, FUSION_STEPS, FUSION_WEIGHTING
+    from hydra_env.perception.train_config import (COLLAB_STEPS, FUSION_HEAD_LR_SCALE, FUSION_RESIDUAL, FUSION_STEPS,
+                                                   FUSION_WEIGHTING)
 
     p.add_argument("--collab-steps", type=_non_negative_int, default=COLLAB_STEPS,
                    help=f"steps of the joint training of detector and fusion net; 0 keeps the zoo detector "
@@ -380,6 +392,12 @@ def _add_collab_steps(p: argparse.ArgumentParser) -> None:
                    f"(default {FUSION_STEPS})")
     p.add_argument("--fusion-weighting", choices=("sigmoid", "logit", "max"), default=FUSION_WEIGHTING,
                    help=f"how the pyramid fusion weighs agents per cell (default {FUSION_WEIGHTING})")
+    p.add_argument("--fusion-residual", action=argparse.BooleanOptionalAction, default=FUSION_RESIDUAL,
+                   help="collaborators add a correction to the ego's map, so the fused path alone is the ego's "
+                   f"map (default {FUSION_RESIDUAL}; --no-fusion-residual is HEAL's fusion)")
+    p.add_argument("--fusion-head-lr-scale", type=_non_negative_float, default=FUSION_HEAD_LR_SCALE,
+                   help="learning rate of the fused head relative to the fusion net's; 0 keeps the detector's head "
+                   f"(default {FUSION_HEAD_LR_SCALE:g})")
     p.add_argument("--fusion-max-minutes", type=float, default=None,
                    help="stop the fusion stage with a checkpoint after this many minutes (rerun to resume)")
 
@@ -396,7 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
         "make-dataset",
         help="generate synthetic sequences and write them to disk",
         description="Generate synthetic sequences (roads, traffic, clutter, per-agent LiDAR) and write "
-        "one compressed .npz per frame plus index.json to --out.",
+        "one compressed .npz per frame plus index.json to --out: all or nothing (written to a temp folder "
+        "beside --out and renamed into place; a concurrent writer of the same folder fails).",
     )
     make.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
     make.add_argument("--sequences", type=_positive_int, default=4, help="number of sequences (default 4)")
@@ -404,6 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--seed", type=_non_negative_int, default=0, help="dataset seed (default 0)")
     make.add_argument("--domains", type=_domains, default=("d0",),
                       help="comma-separated sensor domains to scan every agent in (default d0)")
+    make.add_argument("--overwrite", action="store_true",
+                      help="replace an existing dataset in --out whole (without it, a non-empty --out is refused)")
     make.add_argument("--quiet", action="store_true", help="no progress bar")
     make.set_defaults(func=_cmd_make_dataset)
 
@@ -465,8 +486,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--experiment", choices=sorted(EXPERIMENTS), default="main", help="experiment (default main)")
     bench.add_argument("--preset", type=_csv(str), default=None, help="comma-separated presets (arch, latent, churn; heldout, scalability)")
     bench.add_argument("--policies", nargs="+", default=None,
-                       help="policy names (no_fusion late intermediate metadata coalign hydra ...), NAME(k=v) or "
-                            "module:Class(k=v)")
+                       help="policy names (no_fusion late intermediate metadata coalign hydra ..., or a plugin's "
+                            "entry point of group hydra_env.policies), NAME(k=v) or module:Class(k=v) of a module "
+                            "given with --allow-module")
+    bench.add_argument("--allow-module", action="append", default=[], metavar="MODULE",
+                       help="allow --policies module:Class(...) from MODULE (exact dotted name; repeatable); no "
+                            "other module is imported, and Class must implement FusionPolicy")
     bench.add_argument("--noise", type=_csv(float), default=None, help="comma-separated pose noise sigmas (0,0.4)")
     bench.add_argument("--first-world", type=_non_negative_int, default=4242,
                        help="dataset seed of the first world (default 4242, the bench's; 7001 plays the held-out "

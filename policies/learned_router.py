@@ -5,14 +5,19 @@ slot assignment (:class:`hydra_env.env.slots.SlotAssigner`) and the same observa
 (:class:`hydra_env.env.router_features.RouterObservation`), then the policy network's most likely
 action (``deterministic=True``) gives a route per slot and the ego's alignment; collaborators
 beyond the slots are dropped. Checkpoints are safetensors (the SB3 policy's state dict) plus a
-JSON card (slots, network, feature names, training arguments and results); nothing is pickled.
+JSON card (slots, network, feature names, training arguments and results, and the zoo's digests:
+``sha256`` over card + weights); nothing is pickled, and a checkpoint that fails any check raises
+:class:`RouterCheckpointError` (a ``ZooError``) naming the file.
 ``LearnedRouter.load()`` loads the shipped ``policies/weights/router-churn``; train a new one with
 ``python -m policies.train_router``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,9 +28,11 @@ import numpy as np
 from hydra_env.env.router_features import EGO_FEATURES, SLOT_FEATURES, RouterObservation
 from hydra_env.env.slots import SlotAssigner
 from hydra_env.env.types import Alignment, Route
+from hydra_env.perception.zoo import ZooError, card_sha256, check_state_dict, read_bytes
 from policies.base import EGO
 
-__all__ = ["DEFAULT_CHECKPOINT", "LearnedRouter", "RouterCard", "build_policy", "load_checkpoint", "save_checkpoint"]
+__all__ = ["DEFAULT_CHECKPOINT", "LearnedRouter", "RouterCard", "RouterCheckpointError", "RouterCheckpointMissing",
+           "build_policy", "load_checkpoint", "save_checkpoint"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-churn"
 """The shipped router: ``router-churn.safetensors`` + ``router-churn.json``."""
@@ -66,46 +73,158 @@ def build_policy(slots: int, net_arch: tuple[int, ...]) -> Any:
                                        lambda _: 0.0, net_arch=list(net_arch), activation_fn=torch.nn.Tanh)
 
 
+class RouterCheckpointError(ZooError, ValueError):
+    """A router checkpoint is corrupt, inconsistent with its card or stale; the message names the
+    file. A :class:`~hydra_env.perception.zoo.ZooError` (and a ``ValueError``, as before)."""
+
+
+class RouterCheckpointMissing(RouterCheckpointError, FileNotFoundError):
+    """A router checkpoint file does not exist."""
+
+
+MAX_SLOTS = 64
+"""Most slots a router card may ask for (the env's fixed-slot views are far smaller)."""
+MAX_LAYERS, MAX_WIDTH = 8, 4096
+"""Bounds on a card's ``net_arch`` (hidden layers, units per layer): a card cannot make the loader
+build an unbounded network."""
+
+
 def _paths(path: str | Path) -> tuple[Path, Path]:
     p = Path(path)
     stem = p.with_suffix("") if p.suffix in (".safetensors", ".json") else p
     return stem.with_name(stem.name + ".safetensors"), stem.with_name(stem.name + ".json")
 
 
-def save_checkpoint(policy: Any, card: RouterCard, path: str | Path) -> tuple[Path, Path]:
-    """Write ``<path>.safetensors`` (the policy's state dict) and ``<path>.json`` (the card)."""
-    from safetensors.torch import save_file
+def _state_bytes(policy: Any) -> bytes:
+    """The policy's state dict as safetensors bytes."""
+    from safetensors.torch import save
 
+    return save({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()})
+
+
+def save_checkpoint(policy: Any, card: RouterCard, path: str | Path) -> tuple[Path, Path]:
+    """Write ``<path>.safetensors`` (the policy's state dict) and ``<path>.json`` (the card plus
+    ``weights_sha256`` and ``sha256``, the zoo's scheme: :data:`hydra_env.perception.zoo.CARD_SCHEME`)."""
     weights, meta = _paths(path)
+    blob = _state_bytes(policy)
+    payload = json.loads(json.dumps({**card.to_json(), "weights_sha256": hashlib.sha256(blob).hexdigest()}))
+    payload["sha256"] = card_sha256(payload)
     weights.parent.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}, str(weights))
-    meta.write_text(json.dumps(card.to_json(), indent=2) + "\n")
+    _write_atomic(weights, blob)
+    _write_atomic(meta, (json.dumps(payload, indent=2) + "\n").encode("utf-8"))
     return weights, meta
 
 
-def load_checkpoint(path: str | Path = DEFAULT_CHECKPOINT) -> tuple[Any, RouterCard]:
-    """The SB3 policy (eval mode) and card of a checkpoint; clear errors for missing/stale files."""
-    from safetensors.torch import load_file
-
-    weights, meta = _paths(path)
-    for f in (weights, meta):
-        if not f.is_file():
-            raise FileNotFoundError(f"router checkpoint file {f} not found "
-                                    "(train one: python -m policies.train_router)")
-    raw = json.loads(meta.read_text())
-    card = RouterCard(int(raw["slots"]), tuple(int(n) for n in raw["net_arch"]), bool(raw["smoothing"]),
-                      tuple(raw["slot_features"]), tuple(raw["ego_features"]), raw.get("training", {}),
-                      raw.get("results", {}))
-    if card.slot_features != SLOT_FEATURES or card.ego_features != EGO_FEATURES:
-        raise ValueError(f"router checkpoint {meta} was trained on features {list(card.slot_features)} + "
-                         f"{list(card.ego_features)}; this hydra_env computes {list(SLOT_FEATURES)} + "
-                         f"{list(EGO_FEATURES)}: retrain it (python -m policies.train_router)")
-    policy = build_policy(card.slots, card.net_arch)
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a uniquely named temporary file and a rename."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
-        policy.load_state_dict(load_file(str(weights)))
-    except (RuntimeError, OSError, ValueError) as exc:
-        raise ValueError(f"router checkpoint {weights} does not fit a {card.slots}-slot router with "
-                         f"net_arch {list(card.net_arch)}: {exc}") from exc
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _read(path: Path) -> bytes:
+    """The bytes of a checkpoint file; :class:`RouterCheckpointMissing` / :class:`RouterCheckpointError`."""
+    if not path.exists():
+        raise RouterCheckpointMissing(f"router checkpoint file {path} not found (train one: python -m policies.train_router)")
+    try:
+        return read_bytes(path, "router checkpoint file")
+    except ZooError as exc:
+        raise RouterCheckpointError(str(exc)) from None
+
+
+def _field(raw: dict[str, Any], key: str, types: tuple[type, ...], path: Path) -> Any:
+    """``raw[key]`` of one of ``types`` (a bool is not an int), else :class:`RouterCheckpointError`."""
+    if key not in raw:
+        raise RouterCheckpointError(f"router checkpoint card lacks {key!r}: {path}")
+    value = raw[key]
+    if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+        raise RouterCheckpointError(f"router checkpoint card field {key!r} must be "
+                                    f"{' or '.join(t.__name__ for t in types)}; got {value!r:.80}: {path}")
+    return value
+
+
+def _ints(value: list[Any], key: str, low: int, high: int, path: Path) -> tuple[int, ...]:
+    if not all(isinstance(n, int) and not isinstance(n, bool) and low <= n <= high for n in value):
+        raise RouterCheckpointError(f"router checkpoint card field {key!r} must hold integers in [{low}, {high}]; "
+                                    f"got {value!r:.80}: {path}")
+    return tuple(value)
+
+
+def _strs(value: list[Any], key: str, path: Path) -> tuple[str, ...]:
+    if not all(isinstance(v, str) for v in value):
+        raise RouterCheckpointError(f"router checkpoint card field {key!r} must hold strings; got {value!r:.80}: {path}")
+    return tuple(value)
+
+
+def _parse_card(raw: dict[str, Any], path: Path) -> RouterCard:
+    """The card of JSON object ``raw`` (types and bounds checked), its features this hydra_env's."""
+    slots = _field(raw, "slots", (int,), path)
+    _ints([slots], "slots", 1, MAX_SLOTS, path)
+    net_arch = _field(raw, "net_arch", (list,), path)
+    if not 1 <= len(net_arch) <= MAX_LAYERS:
+        raise RouterCheckpointError(f"router checkpoint card field 'net_arch' must have 1 to {MAX_LAYERS} layers; "
+                                    f"got {net_arch!r:.80}: {path}")
+    card = RouterCard(slots, _ints(net_arch, "net_arch", 1, MAX_WIDTH, path), _field(raw, "smoothing", (bool,), path),
+                      _strs(_field(raw, "slot_features", (list,), path), "slot_features", path),
+                      _strs(_field(raw, "ego_features", (list,), path), "ego_features", path),
+                      _field(raw, "training", (dict,), path) if "training" in raw else {},
+                      _field(raw, "results", (dict,), path) if "results" in raw else {})
+    if card.slot_features != SLOT_FEATURES or card.ego_features != EGO_FEATURES:
+        raise RouterCheckpointError(f"router checkpoint {path} was trained on features {list(card.slot_features)} + "
+                                    f"{list(card.ego_features)}; this hydra_env computes {list(SLOT_FEATURES)} + "
+                                    f"{list(EGO_FEATURES)}: retrain it (python -m policies.train_router)")
+    return card
+
+
+def _check_digests(raw: dict[str, Any], data: bytes, meta: Path, weights: Path) -> None:
+    """The card's ``sha256`` must be its own digest and its ``weights_sha256`` the weights'."""
+    signed = _field(raw, "sha256", (str,), meta)
+    wanted = _field(raw, "weights_sha256", (str,), meta)
+    digest = card_sha256(raw)
+    if digest != signed:
+        raise RouterCheckpointError(f"router checkpoint card was edited or is corrupt (sha256 {digest[:12]}..., "
+                                    f"card says {signed[:12]}...): {meta}")
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != wanted:
+        raise RouterCheckpointError(f"router checkpoint weights are corrupt or replaced (sha256 {digest[:12]}..., "
+                                    f"card says {wanted[:12]}...): {weights}")
+
+
+def _tensors(data: bytes, weights: Path) -> dict[str, Any]:
+    from safetensors.torch import load
+
+    try:
+        return load(data)
+    except Exception as exc:  # safetensors header errors
+        raise RouterCheckpointError(f"router checkpoint weights cannot be read ({exc}): {weights}") from None
+
+
+def load_checkpoint(path: str | Path = DEFAULT_CHECKPOINT) -> tuple[Any, RouterCard]:
+    """The SB3 policy (eval mode) and card of a checkpoint. Checked before anything is loaded:
+    card fields and bounds, features, every tensor's name/shape/dtype against a policy built from
+    the card, the card's sha256 over card + weights, finite weights; every fault a
+    :class:`RouterCheckpointError` naming the file."""
+    weights, meta = _paths(path)
+    data, raw_bytes = _read(weights), _read(meta)
+    try:
+        raw = json.loads(raw_bytes.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise RouterCheckpointError(f"router checkpoint card is not valid JSON ({type(exc).__name__}): {meta}") from None
+    if not isinstance(raw, dict):
+        raise RouterCheckpointError(f"router checkpoint card must be a JSON object; got {type(raw).__name__}: {meta}")
+    card = _parse_card(raw, meta)
+    policy = build_policy(card.slots, card.net_arch)
+    state = _tensors(data, weights)
+    try:
+        check_state_dict(policy.state_dict(), state, weights, error=RouterCheckpointError)
+    except RouterCheckpointError as exc:
+        raise RouterCheckpointError(f"router checkpoint {weights} does not fit a {card.slots}-slot router with "
+                                    f"net_arch {list(card.net_arch)}: {exc}") from None
+    _check_digests(raw, data, meta, weights)
+    policy.load_state_dict(state, strict=True)
     policy.set_training_mode(False)
     return policy, card
 

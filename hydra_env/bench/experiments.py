@@ -75,11 +75,13 @@ HELDOUT_KINDS = ("pp-d0-s0", "pp-d2-s2", "pp-d2-s2")
 
 
 def build_jobs(presets: Sequence[str], policies: Sequence[str], noises: Sequence[float], seeds: int,
-               frames: int, max_collaborators: int = 8, worlds: int = 1, first_world: int = BENCH_DATA_SEED) -> list[Job]:
+               frames: int, max_collaborators: int = 8, worlds: int = 1, first_world: int = BENCH_DATA_SEED,
+               allow_modules: Sequence[str] = ()) -> list[Job]:
     """Jobs of every (preset, noise, world, seed): ``worlds`` world seeds (:func:`world_seeds`,
     ``ValueError`` on a reserved seed) x ``seeds`` sequences each; preset ``scalability`` expands to
-    1..max_collaborators H_P agents."""
-    specs: tuple[PolicySpec, ...] = tuple(parse_policy(p) for p in policies)
+    1..max_collaborators H_P agents. ``allow_modules``: modules whose ``module:Class`` policies may
+    be imported (:func:`~hydra_env.bench.policies.parse_policy`)."""
+    specs: tuple[PolicySpec, ...] = tuple(parse_policy(p, allow_modules) for p in policies)
     jobs = []
     for preset in presets:
         for noise in noises:

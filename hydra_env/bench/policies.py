@@ -1,20 +1,43 @@
 """Policy registry of the benchmark: names -> ``module:Class`` import strings (+ keyword arguments).
 
 ``hydra_env`` never imports ``policies`` or ``baselines`` at import time (DESIGN.md: dependencies
-point down); the runner resolves these strings in its workers. Any ``package.module:Class`` with
-optional ``key=value`` arguments also works, so users benchmark their own FusionPolicy:
-``--policies hydra late mypkg.router:MyRouter(tau=0.3)``.
+point down); the runner resolves these strings in its workers. A policy string is ``NAME``,
+``NAME(key=literal, ...)`` or ``package.module:Class(key=literal, ...)``; it never runs code of
+its own, and what it may import is restricted (issue 13):
+
+* ``NAME``: a built-in policy (:data:`POLICIES`) or a plugin, an entry point of the group
+  ``hydra_env.policies`` (:data:`ENTRY_POINT_GROUP`) that an installed package declares, e.g. in its
+  ``pyproject.toml``::
+
+      [project.entry-points."hydra_env.policies"]
+      my_router = "mypkg.router:MyRouter"
+
+  then ``--policies hydra late my_router(tau=0.3)``. This is the documented way to add policies.
+* ``module:Class``: the target of a built-in or plugin policy, or a class of a module the caller
+  allowed explicitly: ``hydra-env bench --allow-module mypkg.router --policies
+  "mypkg.router:MyRouter(tau=0.3)"`` or ``parse_policy(text, allow_modules=("mypkg.router",))``.
+  A module that is not allowed is never imported (no import side effects). The attribute must be a
+  class with FusionPolicy's members (``name``, ``reset``, ``act``), checked statically before
+  anything is called.
+
+Arguments are Python literals only (``ast.literal_eval``); strings are at most
+:data:`MAX_POLICY_LENGTH` characters. Every refusal is a ``ValueError`` naming the policy string
+and what is allowed.
 """
 
 from __future__ import annotations
 
 import ast
 import importlib
+import inspect
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from importlib.metadata import entry_points
 from typing import Any
 
-__all__ = ["POLICIES", "PolicySpec", "parse_policy"]
+__all__ = ["ENTRY_POINT_GROUP", "FUSION_POLICY_MEMBERS", "MAX_POLICY_LENGTH", "POLICIES", "PolicySpec",
+           "parse_policy", "plugin_policies"]
 
 POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
     "no_fusion": ("baselines.simple:NoFusion", {}),
@@ -32,46 +55,171 @@ POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
 """Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells;
 ``learned`` is the shipped PPO router (``policies/weights/router-churn``)."""
 
-_SPEC = re.compile(r"^(?P<target>[\w.:]+?)(?:\((?P<args>.*)\))?$")
+ENTRY_POINT_GROUP = "hydra_env.policies"
+"""Entry-point group of plugin policies: ``name = "module:Class"`` (a built-in name wins over a plugin's)."""
+
+MAX_POLICY_LENGTH = 1024
+"""Longest accepted policy string (characters): longer ones are refused before parsing, so a
+pathological string cannot exhaust the parser's memory or recursion."""
+
+FUSION_POLICY_MEMBERS: tuple[str, ...] = ("name", "reset", "act")
+"""What ``policies.base.FusionPolicy`` requires; checked on a class before it is instantiated
+(``hydra_env`` cannot import ``policies``, so the protocol is checked structurally)."""
+
+_SPEC = re.compile(r"^(?P<target>[\w.:]+?)(?:\((?P<args>.*)\))?$", re.DOTALL)
+_MODULE = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
+_TARGET = re.compile(r"(?P<module>[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*):(?P<attr>[A-Za-z_]\w*)")
+_MISSING = object()
+
+
+def _short(text: str, limit: int = 200) -> str:
+    """``text`` for an error message: repr'd, cut to ``limit`` characters with its length noted."""
+    return repr(text) if len(text) <= limit else f"{text[:limit]!r}... ({len(text)} characters)"
+
+
+def plugin_policies() -> dict[str, str]:
+    """Installed plugin policies: entry points of :data:`ENTRY_POINT_GROUP`, ``{name: "module:attr"}``.
+
+    Reads the installed packages' metadata only; nothing is imported.
+    """
+    return {ep.name: f"{ep.module}:{ep.attr}" if ep.attr else ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def _allowed(what: str) -> str:
+    """What a policy string may be, for error messages (``what``: the module to suggest allowing)."""
+    plugins = sorted(plugin_policies())
+    return (f"allowed: the built-in policies {sorted(POLICIES)}; plugin policies {plugins} (entry points of "
+            f"group {ENTRY_POINT_GROUP!r}); or module:Class of a module allowed with --allow-module {what} "
+            f"(Python: allow_modules=({what!r},)), the class implementing FusionPolicy")
+
+
+def _check_allow_modules(allow_modules: Iterable[str]) -> tuple[str, ...]:
+    """``allow_modules`` as a tuple of dotted module names (``ValueError`` naming a bad one)."""
+    if isinstance(allow_modules, str):
+        raise ValueError(f"allow_modules must be a sequence of module names, not the string {allow_modules!r}")
+    out = tuple(allow_modules)
+    for m in out:
+        if not isinstance(m, str) or _MODULE.fullmatch(m) is None:
+            raise ValueError(f"allow_modules entry {m!r} is not a dotted module name like 'mypkg.router'")
+    return out
+
+
+def _trusted(target: str, allow_modules: tuple[str, ...]) -> bool:
+    """Whether ``target`` (``module:Class``) may be imported: a built-in or plugin policy's target,
+    or a module named exactly in ``allow_modules`` (a package's submodules must be named too)."""
+    if target in {t for t, _ in POLICIES.values()} or target in plugin_policies().values():
+        return True
+    return target.partition(":")[0] in allow_modules
+
+
+def _fusion_policy_gaps(cls: type) -> list[str]:
+    """The FusionPolicy members ``cls`` lacks, found statically (``inspect.getattr_static``: no
+    descriptor, property or metaclass code runs)."""
+    gaps = []
+    for member in ("reset", "act"):
+        attr = inspect.getattr_static(cls, member, _MISSING)
+        if attr is _MISSING or not (callable(attr) or isinstance(attr, (staticmethod, classmethod))):
+            gaps.append(f"method {member}()")
+    name = inspect.getattr_static(cls, "name", _MISSING)
+    annotated = any("name" in vars(k).get("__annotations__", {}) for k in cls.__mro__)
+    if not (isinstance(name, (str, property)) or (name is _MISSING and annotated)):
+        gaps.append("a str attribute 'name'")
+    return gaps
 
 
 @dataclass(frozen=True)
 class PolicySpec:
-    """A policy to instantiate in a worker: display ``name``, ``module:Class`` target, kwargs."""
+    """A policy to instantiate in a worker: display ``name``, ``module:Class`` target, kwargs, and
+    the modules the caller allowed beyond the built-in and plugin policies (travels to the worker)."""
 
     name: str
     target: str
     kwargs: dict[str, Any] = field(default_factory=dict)
+    allow_modules: tuple[str, ...] = ()
+
+    def resolve(self) -> type:
+        """The policy class of :attr:`target`, after checking that its module may be imported and
+        that it is a class implementing FusionPolicy; nothing of it is called. ``ValueError`` else."""
+        m = _TARGET.fullmatch(self.target)
+        if m is None:
+            raise ValueError(f"policy {_short(self.name)}: target {_short(self.target)} is not module:Class")
+        module, attr = m.group("module"), m.group("attr")
+        if not _trusted(self.target, _check_allow_modules(self.allow_modules)):
+            raise ValueError(f"policy {_short(self.name)}: cannot import module {module!r}: it is not allowed; "
+                             f"{_allowed(module)}")
+        try:
+            obj = getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError) as exc:
+            raise ValueError(f"policy {_short(self.name)}: cannot import {self.target!r} ({exc})") from exc
+        if not isinstance(obj, type):
+            raise ValueError(f"policy {_short(self.name)}: {self.target!r} is a {type(obj).__name__}, not a class "
+                             f"implementing FusionPolicy; nothing was called")
+        gaps = _fusion_policy_gaps(obj)
+        if gaps:
+            raise ValueError(f"policy {_short(self.name)}: class {self.target!r} does not implement FusionPolicy "
+                             f"(lacks {', '.join(gaps)}); nothing was called")
+        return obj
 
     def build(self) -> Any:
-        module, _, cls = self.target.partition(":")
+        """An instance of the policy class (:meth:`resolve`) with :attr:`kwargs`."""
+        cls = self.resolve()
         try:
-            obj = getattr(importlib.import_module(module), cls)
-        except (ImportError, AttributeError) as exc:
-            raise ValueError(f"policy {self.name!r}: cannot import {self.target!r} ({exc})") from exc
-        try:
-            return obj(**self.kwargs)
+            policy = cls(**self.kwargs)
         except TypeError as exc:
-            raise ValueError(f"policy {self.name!r}: bad arguments {self.kwargs} for {self.target} ({exc})") from exc
+            raise ValueError(f"policy {_short(self.name)}: bad arguments {self.kwargs} for {self.target} ({exc})") from exc
+        if not isinstance(getattr(policy, "name", None), str):
+            raise ValueError(f"policy {_short(self.name)}: {self.target} instances must have a str 'name'; "
+                             f"got {getattr(policy, 'name', None)!r}")
+        return policy
 
 
-def parse_policy(text: str) -> PolicySpec:
-    """``hydra``, ``hydra(tau=0.3)`` or ``pkg.mod:Class(key=value, ...)`` -> PolicySpec."""
-    m = _SPEC.match(text.strip())
-    if m is None:
-        raise ValueError(f"cannot parse policy {text!r}; use NAME, NAME(key=value, ...) or module:Class(...)")
-    target, args = m.group("target"), m.group("args")
-    kwargs: dict[str, Any] = {}
-    if args:
-        try:
-            call = ast.parse(f"f({args})", mode="eval").body
-            assert isinstance(call, ast.Call) and not call.args
-            kwargs = {kw.arg: ast.literal_eval(kw.value) for kw in call.keywords}
-        except (SyntaxError, ValueError, AssertionError) as exc:
-            raise ValueError(f"policy {text!r}: arguments must be key=literal pairs") from exc
-    if ":" not in target:
-        if target not in POLICIES:
-            raise ValueError(f"unknown policy {target!r}; built-in: {sorted(POLICIES)} (or module:Class)")
+def _parse_kwargs(text: str, args: str) -> dict[str, Any]:
+    """``key=literal, ...`` -> dict; anything else (calls, names, ``**x``, positional) is refused."""
+    try:
+        call = ast.parse(f"f({args})", mode="eval").body
+        if not isinstance(call, ast.Call) or call.args or any(kw.arg is None for kw in call.keywords):
+            raise ValueError("positional or ** arguments")
+        return {kw.arg: ast.literal_eval(kw.value) for kw in call.keywords}
+    except (SyntaxError, ValueError, TypeError, RecursionError, MemoryError) as exc:
+        raise ValueError(f"policy {_short(text)}: arguments must be key=literal pairs ({type(exc).__name__})") from None
+
+
+def _named(text: str, target: str, kwargs: dict[str, Any], has_args: bool) -> PolicySpec:
+    """The spec of a built-in or plugin policy ``target`` (a name)."""
+    display = text if has_args else target
+    if target in POLICIES:
         builtin, defaults = POLICIES[target]
-        return PolicySpec(text.strip() if args else target, builtin, {**defaults, **kwargs})
-    return PolicySpec(text.strip(), target, kwargs)
+        return PolicySpec(display, builtin, {**defaults, **kwargs})
+    plugins = plugin_policies()
+    if target in plugins:
+        return PolicySpec(display, plugins[target], kwargs)
+    raise ValueError(f"unknown policy {_short(target)}; {_allowed('MODULE')}")
+
+
+def parse_policy(text: str, allow_modules: Iterable[str] = ()) -> PolicySpec:
+    """``hydra``, ``hydra(tau=0.3)``, a plugin's name, or ``pkg.mod:Class(key=value, ...)`` -> PolicySpec.
+
+    ``allow_modules``: modules (exact dotted names) whose classes ``module:Class`` may name beyond
+    the built-in and plugin policies. Nothing is imported here: :meth:`PolicySpec.build` does it,
+    in the worker, after the same checks.
+    """
+    if not isinstance(text, str):
+        raise ValueError(f"a policy must be a string; got {type(text).__name__} {text!r:.80}")
+    if len(text) > MAX_POLICY_LENGTH:
+        raise ValueError(f"policy {_short(text)} is too long: at most {MAX_POLICY_LENGTH} characters")
+    allowed = _check_allow_modules(allow_modules)
+    text = text.strip()
+    m = _SPEC.match(text)
+    if m is None:
+        raise ValueError(f"cannot parse policy {_short(text)}; use NAME, NAME(key=value, ...) or module:Class(...)")
+    target, args = m.group("target"), m.group("args")
+    kwargs = _parse_kwargs(text, args) if args else {}
+    if ":" not in target:
+        return _named(text, target, kwargs, bool(args))
+    t = _TARGET.fullmatch(target)
+    if t is None:
+        raise ValueError(f"policy {_short(text)}: {target!r} is not module:Class (dotted module, one class name)")
+    module = t.group("module")
+    if not _trusted(target, allowed):
+        raise ValueError(f"policy {_short(text)}: cannot import module {module!r}: it is not allowed; {_allowed(module)}")
+    return PolicySpec(text, target, kwargs, (module,) if module in allowed else ())

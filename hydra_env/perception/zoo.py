@@ -1,10 +1,31 @@
-"""Model zoo: trained detectors shipped as safetensors + a JSON card, checked by sha256 at load.
+"""Model zoo: trained detectors shipped as safetensors + a JSON card, both covered by a sha256.
 
 ``load(name)`` returns a ready :class:`~hydra_env.perception.detector.Detector` in eval mode;
 ``available()`` lists what ships; ``ZOO_SPECS`` says how each is trained (``hydra-env train-zoo``
 reproduces all). A card records architecture, domain, seed, grid, the training command, the
-validation AP per class and the weights' sha256; a missing, corrupt or mismatching file raises
-:class:`ZooError` naming it. Never pickle: weights are plain tensors.
+validation AP per class and two digests. Never pickle: weights are plain tensors.
+
+What a load trusts (issue 13), each fault a :class:`ZooError` naming the file:
+
+* **Names are names**: ``[A-Za-z0-9][A-Za-z0-9._-]*``, at most 128 characters, no ``..``
+  (:func:`check_model_name`): no path separators, no absolute paths, nothing outside the zoo folder.
+  The card's ``info.name`` must equal its file stem (a renamed card cannot pose as another model).
+* **The card's sha256 covers card and weights** (scheme :data:`CARD_SCHEME`):
+  ``weights_sha256 = sha256(<name>.safetensors bytes)`` is a card field, and
+  ``sha256 = sha256(canonical JSON of the card without its "sha256" key)`` where the canonical JSON
+  is Python's ``json.dumps(card, sort_keys=True, separators=(",", ":"), ensure_ascii=True)``
+  (:func:`card_sha256`). Editing any card field (grid, name, fusion options) or any weights byte
+  breaks it. It is an integrity check against corruption and inconsistent edits, not a signature:
+  whoever can write the zoo folder can re-sign.
+* **Card and weights agree**: the model is built from the card (a
+  :class:`~hydra_env.perception.collaborative.CollaborativeModel` with the card's
+  ``collaborative.fusion_options`` when the card is collaborative), the card's grid, channels and
+  voxel size must be the built encoder's, and every tensor's name, shape and dtype must match (no
+  missing, no extra keys) before anything is loaded (:func:`check_state_dict`).
+* **Weights are finite**: a NaN or inf in any floating tensor is refused.
+
+A card of the old scheme (no ``weights_sha256``, its ``sha256`` over the weights only) is refused;
+:func:`upgrade_card` re-signs one after checking it under the old scheme.
 """
 
 from __future__ import annotations
@@ -12,22 +33,36 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass
+import re
+import uuid
+from collections.abc import Mapping
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from safetensors.torch import load_file, save_file
+import torch
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
 
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.types import ModelInfo
 
-__all__ = ["ZOO_DIR", "ZOO_ENV_VAR", "ZOO_SPECS", "zoo_root", "ModelCard", "ZooError", "ZooSpec", "available", "card", "load",
-           "load_collaborative", "save"]
+__all__ = ["CARD_SCHEME", "MODEL_NAME_PATTERN", "ZOO_DIR", "ZOO_ENV_VAR", "ZOO_SPECS", "zoo_root", "ModelCard",
+           "ZooError", "ZooSpec", "available", "card", "card_sha256", "check_model_name", "check_state_dict",
+           "load", "load_collaborative", "read_bytes", "read_json_object", "save", "upgrade_card"]
 
 ZOO_DIR = Path(__file__).resolve().parent / "weights"
 """Where the shipped weights and cards live (package data)."""
 ZOO_ENV_VAR = "HYDRA_ENV_ZOO"
 """Environment variable naming another default zoo folder (e.g. your own retrained models)."""
+MODEL_NAME_PATTERN = r"(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9._-]{0,127}"
+"""What a zoo model name may be (a full match): no path separator, no leading dot, no ``..``.
+``hydra_env.config`` checks ``AgentSpec.model`` with the same pattern."""
+CARD_SCHEME = "sha256(canonical card JSON without 'sha256'), the card holding weights_sha256"
+"""The card digest scheme (see the module docstring)."""
+
+_NAME = re.compile(MODEL_NAME_PATTERN)
+_COLLAB_PREFIXES = ("fusion.", "fused_head.")
 
 
 def zoo_root(root: str | os.PathLike[str] | None = None) -> Path:
@@ -68,16 +103,17 @@ class ZooError(RuntimeError):
 
 @dataclass(frozen=True)
 class ModelCard:
-    """The JSON card shipped beside a model's weights."""
+    """The JSON card shipped beside a model's weights (``sha256``: see :data:`CARD_SCHEME`)."""
 
     info: ModelInfo
     training_command: str
     validation_ap: dict[str, Any]  # APTable.as_dict() on the held-out split
     num_parameters: int
+    weights_sha256: str
     sha256: str
     collaborative: dict[str, Any] | None = None
-    """For the ego model: the fusion net's training command and validation figures (its weights,
-    ``fusion.*`` and ``fused_head.*``, are in the same file)."""
+    """For the ego model: the fusion net's training command, ``fusion_options`` and validation
+    figures (its weights, ``fusion.*`` and ``fused_head.*``, are in the same file)."""
 
     def to_json(self) -> dict[str, Any]:
         out = asdict(self)
@@ -86,99 +122,322 @@ class ModelCard:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> ModelCard:
+        """A card from its JSON object; ``ValueError`` naming the first field of a wrong type."""
+        _check_fields(data)
         d = dict(data)
         d["info"] = ModelInfo.from_json(d["info"])
         return cls(**d)
 
 
+_FIELDS: dict[str, tuple[type, ...]] = {
+    "info": (dict,), "training_command": (str,), "validation_ap": (dict,), "num_parameters": (int,),
+    "weights_sha256": (str,), "sha256": (str,), "collaborative": (dict, type(None)),
+}
+"""JSON types of the card's fields (``ModelCard``'s fields, in its order)."""
+_INFO_TYPES: dict[str, tuple[type, ...]] = {
+    "name": (str,), "arch": (str,), "domain": (str,), "seed": (int,), "feature_channels": (int,),
+    "feature_grid": (dict,), "voxel_size": (list,),
+}
+"""JSON types of the ``info`` fields checked here (the others: by ``ModelInfo`` itself)."""
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+def _check_keys(obj: dict[str, Any], cls: type, where: str) -> None:
+    """``ValueError`` naming the keys of ``obj`` that dataclass ``cls`` lacks or requires."""
+    known = {f.name: f for f in fields(cls)}
+    required = [k for k, f in known.items() if f.default is MISSING and f.default_factory is MISSING]
+    missing = [where + k for k in required if k not in obj]
+    unknown = [where + k for k in obj if k not in known]
+    if missing or unknown:
+        raise ValueError(f"card fields missing {missing} / unknown {unknown}")
+
+
+def _check_types(obj: dict[str, Any], types: Mapping[str, tuple[type, ...]], where: str) -> None:
+    """``ValueError`` naming the first field of ``obj`` not of its JSON type (a bool is no int)."""
+    for k, allowed in types.items():
+        if k in obj and (not isinstance(obj[k], allowed) or (isinstance(obj[k], bool) and bool not in allowed)):
+            raise ValueError(f"card field {where + k!r} must be {' or '.join(t.__name__ for t in allowed)}; "
+                             f"got {obj[k]!r:.80}")
+
+
+def _check_fields(data: Any) -> None:
+    """``ValueError`` naming the first missing, unknown or wrongly typed card field."""
+    if not isinstance(data, dict):
+        raise ValueError(f"a card is a JSON object; got {type(data).__name__}")
+    if "weights_sha256" not in data and "sha256" in data:
+        raise ValueError("no 'weights_sha256': the card is signed with the old scheme (sha256 of the weights "
+                         "only); re-sign it with hydra_env.perception.zoo.upgrade_card(name, root)")
+    _check_keys(data, ModelCard, "")
+    _check_types(data, _FIELDS, "")
+    _check_keys(data["info"], ModelInfo, "info.")
+    _check_types(data["info"], _INFO_TYPES, "info.")
+    for k in ("weights_sha256", "sha256"):
+        if _HEX64.fullmatch(data[k]) is None:
+            raise ValueError(f"card field {k!r} must be 64 lowercase hex digits; got {data[k]!r:.80}")
+
+
+def check_model_name(name: Any) -> str:
+    """``name`` if it is a zoo name (:data:`MODEL_NAME_PATTERN`), else :class:`ZooError`: a name
+    never reaches outside the zoo folder (no separators, absolute paths or ``..``)."""
+    if not isinstance(name, str) or _NAME.fullmatch(name) is None:
+        raise ZooError(f"{name!r:.140} is not a zoo model name: letters, digits, '.', '_', '-' (at most 128, "
+                       "starting with a letter or digit), no path separators and no '..'")
+    return name
+
+
 def _paths(name: str, root: Path) -> tuple[Path, Path]:
+    check_model_name(name)
     return root / f"{name}.safetensors", root / f"{name}.json"
 
 
+def read_bytes(path: Path, what: str) -> bytes:
+    """The bytes of file ``path``; :class:`ZooError` naming it (and ``what`` it is) if it is
+    missing, a directory or unreadable."""
+    if path.is_dir():
+        raise ZooError(f"{what} is a directory, not a file: {path}")
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise ZooError(f"{what} is missing: {path}") from None
+    except OSError as exc:
+        raise ZooError(f"{what} cannot be read ({exc.strerror or exc}): {path}") from None
+
+
+def read_json_object(path: Path, what: str) -> dict[str, Any]:
+    """The JSON object in file ``path``; :class:`ZooError` naming it for bad UTF-8, bad JSON or
+    a top level that is not an object."""
+    data = read_bytes(path, what)
+    try:
+        raw = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ZooError(f"{what} is not valid JSON ({type(exc).__name__}: {str(exc)[:120]}): {path}") from None
+    if not isinstance(raw, dict):
+        raise ZooError(f"{what} must hold a JSON object; got {type(raw).__name__}: {path}")
+    return raw
+
+
+def card_sha256(card: Mapping[str, Any]) -> str:
+    """The digest of a card (as JSON data): sha256 of its canonical JSON without the ``sha256`` key."""
+    body = {k: v for k, v in card.items() if k != "sha256"}
+    canonical = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(canonical.encode("ascii")).hexdigest()
+
+
+def _describe(t: torch.Tensor) -> str:
+    return f"{tuple(t.shape)} {str(t.dtype).removeprefix('torch.')}"
+
+
+def check_state_dict(expected: Mapping[str, torch.Tensor], state: Mapping[str, torch.Tensor], path: Path,
+                     error: type[ZooError] = ZooError) -> None:
+    """``state`` (read from ``path``) must hold exactly ``expected``'s keys with the same shapes and
+    dtypes, and only finite floating values; else ``error`` naming the keys and the file."""
+    missing = sorted(set(expected) - set(state))
+    extra = sorted(set(state) - set(expected))
+    wrong = [f"{k}: model {_describe(expected[k])}, file {_describe(state[k])}" for k in sorted(set(expected) & set(state))
+             if expected[k].shape != state[k].shape or expected[k].dtype != state[k].dtype]
+    if missing or extra or wrong:
+        parts = [f"{label} ({len(v)}): {', '.join(v[:5])}{' ...' if len(v) > 5 else ''}"
+                 for label, v in (("missing keys", missing), ("unexpected keys", extra), ("wrong shape/dtype", wrong)) if v]
+        raise error(f"weights do not fit the model of the card: {'; '.join(parts)}: {path}")
+    bad = [k for k, t in state.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        raise error(f"weights hold non-finite values (NaN or inf) in {len(bad)} tensor(s): "
+                    f"{', '.join(sorted(bad)[:5])}: {path}")
+
+
 def available(root: str | os.PathLike[str] | None = None) -> list[str]:
-    """Names of the models whose weights and card are present."""
+    """Names of the models whose weights and card are present (files that are not zoo names are skipped)."""
     base = zoo_root(root)
-    return sorted(p.stem for p in base.glob("*.json") if (base / f"{p.stem}.safetensors").exists())
+    return sorted(p.stem for p in base.glob("*.json")
+                  if _NAME.fullmatch(p.stem) and (base / f"{p.stem}.safetensors").is_file())
+
+
+def _parse_card(raw: dict[str, Any], name: str, path: Path) -> ModelCard:
+    """The card of ``raw`` after checking its fields, its name (= file stem) and its digest."""
+    try:
+        meta = ModelCard.from_json(raw)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ZooError(f"model card is malformed ({exc}): {path}") from None
+    if meta.info.name != name:
+        raise ZooError(f"model card names {meta.info.name!r}, not {name!r} as its file does: {path}")
+    digest = card_sha256(raw)
+    if digest != meta.sha256:
+        raise ZooError(f"model card of {name!r} was edited or is corrupt (sha256 {digest[:12]}..., card says "
+                       f"{meta.sha256[:12]}...): {path}")
+    return meta
+
+
+def _read_card(name: str, base: Path) -> tuple[dict[str, Any], Path]:
+    _, card_path = _paths(name, base)
+    if not card_path.exists():
+        raise ZooError(f"no model {name!r} in the zoo at {base} (card {card_path.name} missing); "
+                       f"available: {available(base)}")
+    return read_json_object(card_path, f"model card of {name!r}"), card_path
 
 
 def card(name: str, root: str | os.PathLike[str] | None = None) -> ModelCard:
-    """The card of zoo model ``name``."""
-    base = zoo_root(root)
-    _, card_path = _paths(name, base)
-    if not card_path.exists():
-        known = available(base)
-        raise ZooError(f"no model {name!r} in the zoo at {base} (card {card_path.name} missing); available: {known}")
+    """The card of zoo model ``name``, its fields and digest checked (the weights are not read)."""
+    raw, card_path = _read_card(name, zoo_root(root))
+    return _parse_card(raw, name, card_path)
+
+
+def _build(meta: ModelCard, path: Path) -> torch.nn.Module:
+    """The (untrained) model the card describes: a Detector, or a CollaborativeModel with the
+    card's fusion options; the card's grid, channels and voxel size must be the encoder's."""
+    name = meta.info.name
     try:
-        return ModelCard.from_json(json.loads(card_path.read_text()))
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise ZooError(f"model card is malformed ({exc!r}): {card_path}") from exc
+        detector = Detector(meta.info)
+        model: torch.nn.Module = detector
+        if meta.collaborative is not None:
+            from hydra_env.perception.collaborative import CollaborativeModel
+
+            model = CollaborativeModel(detector, _fusion_options(meta.collaborative))
+    except (TypeError, ValueError) as exc:
+        raise ZooError(f"model card of {name!r} describes no buildable model ({exc}): {path}") from None
+    enc = detector.encoder
+    built = {"feature_channels": enc.out_channels, "feature_grid": enc.out_grid, "voxel_size": tuple(enc.voxel_size)}
+    for key, value in built.items():
+        if getattr(meta.info, key) != value:
+            raise ZooError(f"model card of {name!r} says info.{key} = {getattr(meta.info, key)!r}, but a "
+                           f"{meta.info.arch} encoder has {value!r}: {path}")
+    return model
 
 
-def _verified_state(name: str, base: Path) -> tuple[ModelCard, dict[str, Any], Path]:
-    """Card, tensors and path of ``name`` after checking the weights' sha256 against the card."""
-    meta = card(name, base)
+def _fusion_options(collaborative: Mapping[str, Any]) -> dict[str, Any]:
+    options = collaborative.get("fusion_options", {})
+    if not isinstance(options, dict):
+        raise ValueError(f"collaborative.fusion_options must be an object; got {options!r:.80}")
+    return dict(options)
+
+
+def _file_key(key: str) -> str:
+    """A model's state-dict key as stored in the file (the collaborative model's detector unprefixed)."""
+    return key.removeprefix("detector.")
+
+
+def _verify(name: str, raw: dict[str, Any], card_path: Path, base: Path) -> tuple[ModelCard, torch.nn.Module]:
+    """Card and loaded model (eval mode) of card ``raw`` of ``name``, after every check of the
+    module docstring (card fields, name, card digest, weights digest, shapes, finite values)."""
+    meta = _parse_card(raw, name, card_path)
     weights_path, _ = _paths(name, base)
-    try:
-        data = weights_path.read_bytes()
-    except FileNotFoundError:
-        raise ZooError(f"weights of {name!r} are missing: {weights_path}") from None
+    data = read_bytes(weights_path, f"weights file of {name!r}")
     digest = hashlib.sha256(data).hexdigest()
-    if digest != meta.sha256:
+    if digest != meta.weights_sha256:
         raise ZooError(f"weights of {name!r} are corrupt or replaced (sha256 {digest[:12]}..., card says "
-                       f"{meta.sha256[:12]}...): {weights_path}")
+                       f"{meta.weights_sha256[:12]}...): {weights_path}")
     try:
-        return meta, load_file(str(weights_path)), weights_path
+        state = load_safetensors(data)  # the bytes just hashed: no second read
     except Exception as exc:  # safetensors header errors
-        raise ZooError(f"weights of {name!r} cannot be read ({exc}): {weights_path}") from exc
+        raise ZooError(f"weights of {name!r} cannot be read ({exc}): {weights_path}") from None
+    model = _build(meta, card_path)
+    expected = {_file_key(k): v for k, v in model.state_dict().items()}
+    check_state_dict(expected, state, weights_path)
+    model.load_state_dict({k: state[_file_key(k)] for k in model.state_dict()}, strict=True)
+    return meta, model.eval()
 
 
-def _load_into(module: Any, state: dict[str, Any], name: str, path: Path) -> None:
-    try:
-        module.load_state_dict(state, strict=True)
-    except Exception as exc:  # missing / unexpected keys, shape mismatches
-        raise ZooError(f"weights of {name!r} do not fit the model ({exc}): {path}") from exc
+def _verified_model(name: str, base: Path) -> tuple[ModelCard, torch.nn.Module]:
+    """Card and loaded model of zoo model ``name`` in folder ``base`` (:func:`_verify`)."""
+    raw, card_path = _read_card(name, base)
+    return _verify(name, raw, card_path, base)
 
 
 def load(name: str, root: str | os.PathLike[str] | None = None) -> Detector:
-    """The trained detector ``name`` in eval mode; its weights' sha256 must match the card."""
-    meta, state, path = _verified_state(name, zoo_root(root))
-    model = Detector(meta.info)
-    _load_into(model, {k: v for k, v in state.items() if not k.startswith(_COLLAB_PREFIXES)}, name, path)
-    return model.eval()
+    """The trained detector ``name`` in eval mode (the detector of a collaborative model's file)."""
+    _, model = _verified_model(name, zoo_root(root))
+    return getattr(model, "detector", model)
 
 
 def load_collaborative(name: str = "pp-d0-s0", root: str | os.PathLike[str] | None = None) -> Any:
     """The ego's :class:`~hydra_env.perception.collaborative.CollaborativeModel` (detector + fusion)."""
+    base = zoo_root(root)
+    meta, model = _verified_model(name, base)
+    if meta.collaborative is None:
+        raise ZooError(f"zoo model {name!r} ships no fusion net (train it with `hydra-env train --collaborative`): "
+                       f"{_paths(name, base)[1]}")
+    return model
+
+
+def _json_normal(data: Any) -> Any:
+    """``data`` as it reads back from JSON (tuples become lists): what the digest is taken over."""
+    return json.loads(json.dumps(data))
+
+
+def _collaborative_meta(model: Any, collaborative: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The card's ``collaborative`` entry: for a CollaborativeModel it records the model's own
+    ``fusion_options`` (so any options load back into the same architecture)."""
     from hydra_env.perception.collaborative import CollaborativeModel
 
-    meta, state, path = _verified_state(name, zoo_root(root))
-    if meta.collaborative is None or not any(k.startswith(_COLLAB_PREFIXES) for k in state):
-        raise ZooError(f"zoo model {name!r} ships no fusion net (train it with `hydra-env train-collab`): {path}")
-    model = CollaborativeModel(Detector(meta.info), dict(meta.collaborative.get("fusion_options", {})))
-    _load_into(model, {(k if k.startswith(_COLLAB_PREFIXES) else f"detector.{k}"): v for k, v in state.items()},
-               name, path)
-    return model.eval()
+    if not isinstance(model, CollaborativeModel):
+        if collaborative is not None:
+            raise ValueError(f"zoo.save: collaborative metadata given for {type(model).__name__} "
+                             f"{model.info.name!r}, which has no fusion net")
+        return None
+    options = _json_normal(dict(model.fusion_options))
+    given = (collaborative or {}).get("fusion_options")
+    if given is not None and _json_normal(given) != options:
+        raise ValueError(f"zoo.save: collaborative.fusion_options {given!r} differ from the model's {options!r}")
+    return {**(collaborative or {}), "fusion_options": options}
 
 
-_COLLAB_PREFIXES = ("fusion.", "fused_head.")
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a uniquely named temporary file and a rename."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _signed(payload: dict[str, Any]) -> dict[str, Any]:
+    """``payload`` (JSON-normal) with its :func:`card_sha256` as ``sha256``, written in
+    :class:`ModelCard`'s field order (the digest does not depend on the order)."""
+    body = {k: v for k, v in payload.items() if k != "sha256"}
+    signed = {**body, "sha256": card_sha256(body)}
+    return {k: signed[k] for k in sorted(signed, key=lambda k: list(_FIELDS).index(k) if k in _FIELDS else len(_FIELDS))}
+
+
+def _write_card(card_path: Path, payload: dict[str, Any]) -> None:
+    _write_atomic(card_path, json.dumps(payload, indent=1).encode("utf-8"))
 
 
 def save(model: Any, validation_ap: dict[str, Any], training_command: str,
          root: str | os.PathLike[str] | None = None, collaborative: dict[str, Any] | None = None) -> ModelCard:
-    """Write a Detector (or a CollaborativeModel, with ``collaborative`` metadata) as
-    ``<name>.safetensors`` + ``<name>.json`` into the zoo folder."""
+    """Write a Detector (or a CollaborativeModel, with ``collaborative`` metadata; its
+    ``fusion_options`` are recorded from the model) as ``<name>.safetensors`` + ``<name>.json``
+    into the zoo folder, the card signed over card and weights (:data:`CARD_SCHEME`)."""
     base = zoo_root(root)
-    base.mkdir(parents=True, exist_ok=True)
     weights_path, card_path = _paths(model.info.name, base)
-    state = {k.removeprefix("detector."): v.detach().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(weights_path), metadata={"name": model.info.name, "arch": model.info.arch})
-    meta = ModelCard(
-        info=model.info,
-        training_command=training_command,
-        validation_ap=validation_ap,
-        num_parameters=sum(p.numel() for p in model.parameters()),
-        sha256=hashlib.sha256(weights_path.read_bytes()).hexdigest(),
-        collaborative=collaborative,
-    )
-    card_path.write_text(json.dumps(meta.to_json(), indent=1))
+    collaborative = _collaborative_meta(model, collaborative)
+    state = {_file_key(k): v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    blob = save_safetensors(state, metadata={"name": model.info.name, "arch": model.info.arch})
+    payload = _json_normal({
+        "info": model.info.to_json(), "training_command": training_command, "validation_ap": validation_ap,
+        "num_parameters": sum(p.numel() for p in model.parameters()),
+        "weights_sha256": hashlib.sha256(blob).hexdigest(), "collaborative": collaborative,
+    })
+    payload = _signed(payload)
+    base.mkdir(parents=True, exist_ok=True)
+    _write_atomic(weights_path, blob)
+    _write_card(card_path, payload)
+    return _parse_card(payload, model.info.name, card_path)
+
+
+def upgrade_card(name: str, root: str | os.PathLike[str] | None = None) -> ModelCard:
+    """Re-sign the card of ``name`` with :data:`CARD_SCHEME`, weights untouched: only if it checks
+    under the old scheme (its ``sha256`` that of the weights) and the re-signed card passes every
+    load check. A card already of the new scheme is only verified."""
+    base = zoo_root(root)
+    raw, card_path = _read_card(name, base)
+    if "weights_sha256" in raw:
+        return _verify(name, raw, card_path, base)[0]
+    weights_path, _ = _paths(name, base)
+    digest = hashlib.sha256(read_bytes(weights_path, f"weights file of {name!r}")).hexdigest()
+    if raw.get("sha256") != digest:
+        raise ZooError(f"card of {name!r} does not match its weights under the old scheme either "
+                       f"(weights sha256 {digest[:12]}...): {card_path}")
+    payload = _signed({**raw, "weights_sha256": digest})
+    meta = _verify(name, payload, card_path, base)[0]
+    _write_card(card_path, payload)
     return meta
