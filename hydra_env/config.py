@@ -12,25 +12,56 @@ Every dataclass is frozen and validated on construction, so a bad value fails wh
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+import os
+import re
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from hydra_env.checks import is_finite_real, is_int, is_real
 from hydra_env.data.synthetic import DatasetConfig
 
-__all__ = ["AgentSpec", "ChurnConfig", "EnvConfig", "PRESETS", "PoseNoise", "make_config"]
+__all__ = ["AgentSpec", "ChurnConfig", "EnvConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
+           "MAX_ROT_STD", "PRESETS", "PoseNoise", "make_config"]
+
+_ZOO_NAME = r"(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9._-]{0,127}"
+"""A zoo model name: ``hydra_env.perception.zoo.MODEL_NAME_PATTERN`` (kept torch-free here)."""
 
 KINDS: tuple[str, ...] = ("E_P", "H_P", "X_P", "X_S", "X_V")
 """Agent kinds in the paper's notation (see DESIGN.md)."""
 
+MAX_POS_STD = 100.0
+"""Largest ``PoseNoise.pos_std`` (metres): beyond the default 70 m comm range a reported position
+carries no information, and far larger values overflow the pose arithmetic."""
+
+MAX_ROT_STD = 180.0
+"""Largest ``PoseNoise.rot_std`` (degrees): a yaw std of half a turn is already uniform heading."""
+
+MAX_ARRIVAL_RATE = 100.0
+"""Largest ``ChurnConfig.arrival_rate`` (expected arrivals per step; each arrival is a draw and a
+join attempt, so ``1e9`` would hang a step)."""
+
+MAX_AGENTS = 1024
+"""Largest ``EnvConfig.max_agents`` (one observation and action space is built per pool id)."""
+
+MAX_BOXES = 10_000
+"""Largest ``EnvConfig.max_boxes`` (every observation pads two ``(max_boxes, 8)`` arrays per agent)."""
+
 
 def _check(cond: bool, cls: str, name: str, value: Any, must: str) -> None:
+    """``ValueError`` naming ``cls.name`` and ``value`` unless ``cond`` (types and values alike:
+    one exception type for every invalid config)."""
     if not cond:
         raise ValueError(f"{cls}.{name} must be {must}; got {value!r}")
 
 
-def _finite_nonneg(cls: str, name: str, value: Any) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0
-    _check(ok, cls, name, value, "a finite number >= 0")
+def _finite_nonneg(cls: str, name: str, value: Any, top: float = math.inf) -> None:
+    """``value`` is a real number (not a bool or str) in ``[0, top]``."""
+    ok = is_finite_real(value) and 0 <= value <= top
+    _check(ok, cls, name, value, "a finite number >= 0" if math.isinf(top) else f"a number in [0, {top:g}]")
+
+
+def _bool(cls: str, name: str, value: Any) -> None:
+    _check(isinstance(value, bool), cls, name, value, "a bool (True or False)")
 
 
 @dataclass(frozen=True)
@@ -40,7 +71,8 @@ class PoseNoise:
     x, y ~ N(0, pos_std) metres and yaw ~ N(0, rot_std) *degrees* (Laplace with scale = std if
     ``distribution="laplace"``). ``model``: ``iid`` a fresh draw every frame, ``bias`` one draw per
     agent for its whole stay (what OpenCOOD's reseeding produces), ``ar1`` temporally correlated
-    ``e_t = rho e_{t-1} + sqrt(1 - rho^2) eps_t`` (same marginal std).
+    ``e_t = rho e_{t-1} + sqrt(1 - rho^2) eps_t`` (same marginal std). Bounds: ``pos_std`` in
+    [0, ``MAX_POS_STD`` = 100] metres, ``rot_std`` in [0, ``MAX_ROT_STD`` = 180] degrees.
     """
 
     pos_std: float = 0.0
@@ -50,13 +82,13 @@ class PoseNoise:
     rho: float = 0.9
 
     def __post_init__(self) -> None:
-        _finite_nonneg("PoseNoise", "pos_std", self.pos_std)
-        _finite_nonneg("PoseNoise", "rot_std", self.rot_std)
-        _check(self.distribution in ("gaussian", "laplace"), "PoseNoise", "distribution", self.distribution,
-               "'gaussian' or 'laplace'")
-        _check(self.model in ("iid", "bias", "ar1"), "PoseNoise", "model", self.model, "'iid', 'bias' or 'ar1'")
-        _check(isinstance(self.rho, (int, float)) and 0.0 <= self.rho < 1.0, "PoseNoise", "rho", self.rho,
-               "in [0, 1)")
+        _finite_nonneg("PoseNoise", "pos_std", self.pos_std, MAX_POS_STD)
+        _finite_nonneg("PoseNoise", "rot_std", self.rot_std, MAX_ROT_STD)
+        _check(isinstance(self.distribution, str) and self.distribution in ("gaussian", "laplace"), "PoseNoise",
+               "distribution", self.distribution, "'gaussian' or 'laplace'")
+        _check(isinstance(self.model, str) and self.model in ("iid", "bias", "ar1"), "PoseNoise", "model", self.model,
+               "'iid', 'bias' or 'ar1'")
+        _check(is_real(self.rho) and 0.0 <= self.rho < 1.0, "PoseNoise", "rho", self.rho, "a number in [0, 1)")
 
     @classmethod
     def sigma(cls, s: float, **kwargs: Any) -> PoseNoise:
@@ -82,15 +114,16 @@ class AgentSpec:
     weight: float = 1.0
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.model, str) and bool(self.model), "AgentSpec", "model", self.model, "a zoo model name")
+        _check(isinstance(self.model, str) and re.fullmatch(_ZOO_NAME, self.model) is not None, "AgentSpec", "model",
+               self.model, "a zoo model name (letters, digits, '.', '_', '-'; no path separators or '..')")
         if self.domain is not None:
             from hydra_env.world.domains import DOMAINS
 
-            _check(self.domain in DOMAINS, "AgentSpec", "domain", self.domain, f"one of {sorted(DOMAINS)}")
+            _check(isinstance(self.domain, str) and self.domain in DOMAINS, "AgentSpec", "domain", self.domain, f"one of {sorted(DOMAINS)}")
         _check(self.pose_noise is None or isinstance(self.pose_noise, PoseNoise), "AgentSpec", "pose_noise",
                self.pose_noise, "a PoseNoise or None")
-        _check(isinstance(self.weight, (int, float)) and math.isfinite(self.weight) and self.weight > 0,
-               "AgentSpec", "weight", self.weight, "a finite number > 0")
+        _check(is_finite_real(self.weight) and self.weight > 0, "AgentSpec", "weight", self.weight,
+               "a finite number > 0")
 
 
 @dataclass(frozen=True)
@@ -101,7 +134,8 @@ class ChurnConfig:
     ``arrival_rate`` is the expected number of arrivals per step, each of a kind drawn from ``mix``
     by weight. ``mean_lifetime`` (steps, exponential) ends a stay; ``None`` keeps an agent until
     the episode ends. ``leave_out_of_range`` ends it when the entity drives out of comm range.
-    ``pose_noise`` is the default of specs that do not set their own.
+    ``pose_noise`` is the default of specs that do not set their own. ``arrival_rate`` is at most
+    ``MAX_ARRIVAL_RATE`` (100 per step).
     """
 
     initial: tuple[AgentSpec, ...] = ()
@@ -116,13 +150,13 @@ class ChurnConfig:
             value = getattr(self, name)
             _check(isinstance(value, tuple) and all(isinstance(a, AgentSpec) for a in value), "ChurnConfig", name,
                    value, "a tuple of AgentSpec")
-        _finite_nonneg("ChurnConfig", "arrival_rate", self.arrival_rate)
+        _finite_nonneg("ChurnConfig", "arrival_rate", self.arrival_rate, MAX_ARRIVAL_RATE)
         _check(self.arrival_rate == 0 or bool(self.mix), "ChurnConfig", "mix", self.mix,
                "non-empty when arrival_rate > 0")
         if self.mean_lifetime is not None:
-            _check(isinstance(self.mean_lifetime, (int, float)) and math.isfinite(self.mean_lifetime)
-                   and self.mean_lifetime > 0, "ChurnConfig", "mean_lifetime", self.mean_lifetime,
-                   "a finite number > 0 or None")
+            _check(is_finite_real(self.mean_lifetime) and self.mean_lifetime > 0, "ChurnConfig", "mean_lifetime",
+                   self.mean_lifetime, "a finite number > 0 or None")
+        _bool("ChurnConfig", "leave_out_of_range", self.leave_out_of_range)
         _check(isinstance(self.pose_noise, PoseNoise), "ChurnConfig", "pose_noise", self.pose_noise, "a PoseNoise")
 
     def noise_of(self, spec: AgentSpec) -> PoseNoise:
@@ -154,6 +188,15 @@ class EnvConfig:
     ``agpgo_prior`` (default on; an extension beyond the paper) gives AG-PGO a prior on each LATE
     agent's reported pose with the agent's nominal accuracy (its ``PoseNoise`` std, floored), so that
     weak or biased anchors cannot move an exact pose; ``False`` runs the paper's AG-PGO.
+    ``agpgo_intermediate`` (default on; an extension beyond the paper, which corrects LATE agents
+    only) makes the AG_PGO action also correct each INTERMEDIATE agent's pose before stage 1, with
+    its own boxes against the ego's (same prior), so that a noisy pose does not misplace its map.
+
+    Validation is strict: counts are ints and flags bools (``True`` is not ``1``), magnitudes real
+    numbers (a string is refused, not parsed); ``max_agents`` is in [len(churn.initial),
+    ``MAX_AGENTS`` = 1024] and ``max_boxes`` in [1, ``MAX_BOXES`` = 10000]. Every invalid value
+    raises ``ValueError`` naming the field and the value. What needs the model zoo (each model's
+    default domain among the frame source's domains) is checked when the env is built.
     """
 
     dataset: DatasetConfig = field(default_factory=_default_dataset)
@@ -176,38 +219,78 @@ class EnvConfig:
     cache_mb: float = 1024.0
     zoo_dir: str | None = None
     agpgo_prior: bool = True
+    agpgo_intermediate: bool = True
 
     def __post_init__(self) -> None:
+        self._check_parts()
+        self._check_episode()
+        self._check_numbers()
+        self._check_sizes()
+        self._check_flags()
+        self._check_agents()
+
+    def _check_parts(self) -> None:
+        """Nested configs and names (types first: later checks read their fields)."""
         c = "EnvConfig"
         _check(isinstance(self.dataset, DatasetConfig), c, "dataset", self.dataset, "a DatasetConfig")
         _check(isinstance(self.churn, ChurnConfig), c, "churn", self.churn, "a ChurnConfig")
-        if self.episode_length is not None:
-            _check(isinstance(self.episode_length, int) and 1 <= self.episode_length <= self.dataset.num_frames,
-                   c, "episode_length", self.episode_length, f"an int in [1, {self.dataset.num_frames}] or None")
-        if self.sequences is not None:
-            ok = (isinstance(self.sequences, tuple) and len(self.sequences) > 0
-                  and all(isinstance(s, int) and 0 <= s < self.dataset.num_sequences for s in self.sequences))
-            _check(ok, c, "sequences", self.sequences,
-                   f"a non-empty tuple of sequence indices in [0, {self.dataset.num_sequences}) or None")
-        for name in ("eval_range", "comm_range"):
-            v = getattr(self, name)
-            _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, c, name, v, "a finite number > 0")
-        for name in ("reward_iou", "nms_iou"):
-            v = getattr(self, name)
-            _check(isinstance(v, (int, float)) and 0 < v < 1, c, name, v, "in (0, 1)")
+        _check(isinstance(self.ego_model, str) and re.fullmatch(_ZOO_NAME, self.ego_model) is not None, c,
+               "ego_model", self.ego_model, "a zoo model name")
+        _check(self.zoo_dir is None or isinstance(self.zoo_dir, (str, os.PathLike)), c, "zoo_dir", self.zoo_dir,
+               "a folder path (str or PathLike) or None")
         from hydra_env.collab.merge import MERGE_OPERATORS
 
         _check(isinstance(self.stage2_merge, str) and self.stage2_merge in MERGE_OPERATORS, c, "stage2_merge",
                self.stage2_merge, f"one of {list(MERGE_OPERATORS)}")
+
+    def _check_episode(self) -> None:
+        """Episode length and sequence choice against the dataset's sizes."""
+        c, ds = "EnvConfig", self.dataset
+        if self.episode_length is not None:
+            _check(is_int(self.episode_length) and 1 <= self.episode_length <= ds.num_frames, c, "episode_length",
+                   self.episode_length, f"an int in [1, {ds.num_frames}] or None")
+        if self.sequences is not None:
+            ok = (isinstance(self.sequences, tuple) and len(self.sequences) > 0
+                  and all(is_int(s) and 0 <= s < ds.num_sequences for s in self.sequences))
+            _check(ok, c, "sequences", self.sequences,
+                   f"a non-empty tuple of sequence indices in [0, {ds.num_sequences}) or None")
+
+    def _check_numbers(self) -> None:
+        """Ranges, IoUs, thresholds and the cache's megabytes: real numbers (no bools, no strings)."""
+        c = "EnvConfig"
+        for name in ("eval_range", "comm_range"):
+            v = getattr(self, name)
+            _check(is_finite_real(v) and v > 0, c, name, v, "a finite number > 0")
+        for name in ("reward_iou", "nms_iou"):
+            v = getattr(self, name)
+            _check(is_real(v) and 0 < v < 1, c, name, v, "a number in (0, 1)")
         for name in ("score_threshold", "late_score_threshold"):
             v = getattr(self, name)
-            _check(isinstance(v, (int, float)) and 0 <= v < 1, c, name, v, "in [0, 1)")
-        for name, lo in (("min_gt_points", 1), ("max_agents", 1), ("max_boxes", 1), ("cache_entries", 0)):
+            _check(is_real(v) and 0 <= v < 1, c, name, v, "a number in [0, 1)")
+        _check(is_finite_real(self.cache_mb) and self.cache_mb >= 0, c, "cache_mb", self.cache_mb,
+               "a finite number >= 0")
+
+    def _check_sizes(self) -> None:
+        """Counts: ints (no bools), bounded where the env allocates by them."""
+        c = "EnvConfig"
+        for name, lo, top in (("min_gt_points", 1, None), ("max_agents", 1, MAX_AGENTS), ("max_boxes", 1, MAX_BOXES),
+                              ("cache_entries", 0, None)):
             v = getattr(self, name)
-            _check(isinstance(v, int) and not isinstance(v, bool) and v >= lo, c, name, v, f"an int >= {lo}")
-        _check(isinstance(self.cache_mb, (int, float)) and math.isfinite(self.cache_mb) and self.cache_mb >= 0,
-               c, "cache_mb", self.cache_mb, "a finite number >= 0")
-        _check(isinstance(self.agpgo_prior, bool), c, "agpgo_prior", self.agpgo_prior, "a bool (True or False)")
+            ok = is_int(v) and v >= lo and (top is None or v <= top)
+            _check(ok, c, name, v, f"an int >= {lo}" if top is None else f"an int in [{lo}, {top}]")
+
+    def _check_flags(self) -> None:
+        for name in ("observe_features", "agpgo_prior", "agpgo_intermediate"):
+            _bool("EnvConfig", name, getattr(self, name))
+
+    def _check_agents(self) -> None:
+        """Every initial agent gets a pool id; explicit agent domains exist in the dataset (a model's
+        default domain is checked by the env, which reads the zoo cards)."""
+        c = "EnvConfig"
+        n = len(self.churn.initial)
+        _check(self.max_agents >= n, c, "max_agents", self.max_agents,
+               f">= len(churn.initial) = {n} (each initial agent takes a fresh id; fewer would silently keep "
+               f"{n - self.max_agents} of them out)")
         domains = {s.domain for s in (*self.churn.initial, *self.churn.mix) if s.domain is not None}
         missing = sorted(domains - set(self.dataset.domains))
         _check(not missing, c, "dataset.domains", self.dataset.domains, f"a superset of the agents' domains {missing}")
@@ -240,12 +323,26 @@ PRESETS: tuple[str, ...] = ("arch", "churn", "latent")
 
 def make_config(preset: str = "latent", pose_noise: float | PoseNoise = 0.0, **overrides: Any) -> EnvConfig:
     """The ``EnvConfig`` of a preset, with the paper's ``sigma`` (or a full PoseNoise) on every
-    collaborator and any EnvConfig field overridden by keyword (``dataset=...``, ``max_boxes=...``)."""
-    if preset not in PRESETS:
+    collaborator and any EnvConfig field overridden by keyword (``dataset=...``, ``max_boxes=...``).
+
+    ``pose_noise`` is a number in [0, ``MAX_POS_STD``] (metres and degrees) or a ``PoseNoise``;
+    ``None``, strings, bools and sequences are refused with a ``ValueError`` naming it."""
+    if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {sorted(PRESETS)}")
-    noise = pose_noise if isinstance(pose_noise, PoseNoise) else PoseNoise.sigma(float(pose_noise))
+    noise = _preset_noise(pose_noise)
     unknown = sorted(set(overrides) - set(EnvConfig.__dataclass_fields__))
     if unknown:
         raise ValueError(f"unknown EnvConfig field(s) {unknown}; valid: {sorted(EnvConfig.__dataclass_fields__)}")
     churn = overrides.pop("churn", None) or _preset(preset, noise)
-    return replace(EnvConfig(churn=churn), **overrides)
+    return EnvConfig(churn=churn, **overrides)
+
+
+def _preset_noise(pose_noise: Any) -> PoseNoise:
+    """The preset's ``PoseNoise`` from ``make_config``'s ``pose_noise`` (a sigma or a PoseNoise)."""
+    if isinstance(pose_noise, PoseNoise):
+        return pose_noise
+    top = min(MAX_POS_STD, MAX_ROT_STD)
+    if not (is_finite_real(pose_noise) and 0 <= pose_noise <= top):
+        raise ValueError(f"pose_noise must be a number in [0, {top:g}] (the paper's sigma: metres and degrees) "
+                         f"or a PoseNoise; got {pose_noise!r} ({type(pose_noise).__name__})")
+    return PoseNoise.sigma(float(pose_noise))

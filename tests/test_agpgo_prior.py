@@ -298,9 +298,46 @@ def test_env_passes_the_nominal_accuracy_as_the_prior(monkeypatch, prior):
     _, infos = env.reset(seed=0)
     actions = {a: 2 if infos[a]["truth"]["kind"] == "H_P" else 1 for a in env.agents[1:]}
     env.step({"ego": np.array([2, 0]), **actions})
-    n_late = sum(r == 1 for r in actions.values())
-    assert len(seen) == 1
-    if prior:
-        np.testing.assert_allclose(seen[0], np.tile([0.3, 0.3, np.radians(0.3)], (n_late, 1)))
-    else:
-        assert seen[0] is None
+    n_inter, n_late = sum(r == 2 for r in actions.values()), sum(r == 1 for r in actions.values())
+    assert len(seen) == 2  # the INTERMEDIATE agents against the ego's boxes, then the LATE ones against stage 1
+    for got, n in zip(seen, (n_inter, n_late)):
+        if prior:
+            np.testing.assert_allclose(got, np.tile([0.3, 0.3, np.radians(0.3)], (n, 1)))
+        else:
+            assert got is None
+
+
+@pytest.mark.parametrize("intermediate", [True, False])
+def test_agpgo_corrects_intermediate_agents_before_stage_1(monkeypatch, intermediate):
+    """AG_PGO with ``agpgo_intermediate``: the H_P's pose that places its map is AG-PGO's correction
+    of its own boxes against the ego's detector boxes (much closer to the truth than the report at
+    sigma 0.4); without it the report is used, as in the paper."""
+    calls = []
+
+    def spy(anchors, late, config=None, prior_std=None):  # noqa: ANN001, ANN202
+        res = ag_pgo(anchors, late, config, prior_std=prior_std)
+        calls.append((anchors, res))
+        return res
+
+    monkeypatch.setattr(parallel_env, "ag_pgo", spy)
+    data = DatasetConfig(seed=3, num_sequences=1, num_frames=3, domains=("d0", "d1", "d2"))
+    env = hydra_env.parallel_env("latent", pose_noise=0.4, dataset=data, agpgo_intermediate=intermediate)
+    _, infos = env.reset(seed=0)
+    hp = next(a for a in env.agents[1:] if infos[a]["truth"]["kind"] == "H_P")
+    errors = []
+    for _ in range(2):
+        actions = {a: 2 if a == hp else 0 for a in env.agents[1:]}  # the H_P INTERMEDIATE, the rest DROP
+        ego_boxes = env.unwrapped.perception.ego_alone(env.unwrapped._sequence, env.unwrapped.frame_index, "d0")
+        _, _, _, _, infos = env.step({"ego": np.array([2, 0]), **actions})
+        last = env.unwrapped.last
+        if intermediate:
+            anchors, res = calls[-1]
+            np.testing.assert_array_equal(anchors.boxes, ego_boxes.boxes)
+            assert bool(res.corrected[0])
+            np.testing.assert_array_equal(last.used[hp], res.poses[0])
+        else:
+            assert not calls
+            np.testing.assert_array_equal(last.used[hp], last.reported[hp])
+        errors.append((np.hypot(*(last.used[hp] - last.true[hp])[:2]), np.hypot(*(last.reported[hp] - last.true[hp])[:2])))
+    if intermediate:
+        assert all(used < 0.5 * reported for used, reported in errors), errors

@@ -115,9 +115,13 @@ def test_fixed_slots_constant_agents_and_inactive_slots_drop() -> None:
             else:
                 seen_occupied = True
                 assert o["active"][0] == 1 and occupant in env.env.agents
-        # every slot is sent INTERMEDIATE: empty slots' actions are ignored, unslotted agents DROP
+        # occupied slots are sent INTERMEDIATE, empty ones DROP (anything else is refused); unslotted agents DROP
         before = env.state_slots
-        obs, rewards, terms, truncs, infos = env.step({"ego": np.array([0, 0]), "slot_0": 2, "slot_1": 2})
+        routes = {f"slot_{i}": 0 if occupant is None else 2 for i, occupant in enumerate(before.occupants)}
+        for empty in (name for name, r in routes.items() if r == 0):
+            with pytest.raises(ValueError, match=f"{empty}: the slot is empty"):
+                env.step({"ego": np.array([0, 0]), **routes, empty: 2})
+        obs, rewards, terms, truncs, infos = env.step({"ego": np.array([0, 0]), **routes})
         assert set(rewards) == {"ego", "slot_0", "slot_1"} and len(set(rewards.values())) == 1
         assert not any(terms.values())
         for a, r in env.env.last.routes.items():
@@ -156,7 +160,8 @@ def test_fixed_slots_numeric_infos_and_flat_mask_keep_fixed_shapes() -> None:
     keys = {a: set(i) for a, i in infos.items()}
     assert keys == {"ego": {"ap", "reward_defined", "unslotted"}, "slot_0": {"active"}, "slot_1": {"active"}}
     assert obs["ego"]["action_mask"].shape == (5,) and env.observation_space("ego").contains(obs["ego"])
-    obs, rewards, _, _, infos = env.step({"ego": np.array([2, 0]), "slot_0": 1, "slot_1": 1})
+    late = {f"slot_{i}": int(o is not None) for i, o in enumerate(env.state_slots.occupants)}  # empty slots DROP
+    obs, rewards, _, _, infos = env.step({"ego": np.array([2, 0]), **late})
     assert {a: set(i) for a, i in infos.items()} == keys
     assert infos["ego"]["ap"] == pytest.approx(rewards["ego"]) or not infos["ego"]["reward_defined"]
 
@@ -179,8 +184,9 @@ def test_fixed_slots_with_torchrl_pettingzoo_wrapper() -> None:
 def test_fixed_slots_with_a_supersuit_wrapper() -> None:
     ss = pytest.importorskip("supersuit")
     env = ss.clip_reward_v0(_fixed(2), lower_bound=0.0, upper_bound=0.5)  # goes through AEC and back
-    env.reset(seed=0)
-    _, rewards, _, _, _ = env.step({"ego": np.array([0, 0]), "slot_0": 1, "slot_1": 1})
+    obs, _ = env.reset(seed=0)
+    late = {s: int(obs[s]["active"][0]) for s in ("slot_0", "slot_1")}  # LATE where occupied, DROP where empty
+    _, rewards, _, _, _ = env.step({"ego": np.array([0, 0]), **late})
     assert set(rewards) == {"ego", "slot_0", "slot_1"} and all(0.0 <= r <= 0.5 for r in rewards.values())
     parallel_api_test(env, num_cycles=6)
 

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hydra_env.checks import is_int
 from hydra_env.data.frame import Frame, FrameSource
 from hydra_env.world.domains import get_domain
 from hydra_env.world.lidar import LidarScan, cast_scan
@@ -26,12 +27,27 @@ from hydra_env.world.scenario import Scenario, ScenarioConfig, ScenarioGenerator
 if TYPE_CHECKING:
     from hydra_env.data.storage import DiskDataset
 
-__all__ = ["DatasetConfig", "SyntheticDataset"]
+__all__ = ["MAX_FRAMES", "MAX_SEQUENCES", "DatasetConfig", "SyntheticDataset"]
+
+
+MAX_SEQUENCES = 1_000_000
+"""Upper bound of ``DatasetConfig.num_sequences`` (sequences are generated on demand, but the env
+enumerates them; a typo like ``10**9`` should fail at once, not in a MemoryError)."""
+
+MAX_FRAMES = 10_000
+"""Upper bound of ``DatasetConfig.num_frames`` (1000 s at 10 Hz; a scenario precomputes every
+frame's trajectories, ~40 s per 1000 frames, so larger sequences are better split)."""
 
 
 @dataclass(frozen=True)
 class DatasetConfig:
-    """What to generate: how many sequences of how many frames, from which seed, in which domains."""
+    """What to generate: how many sequences of how many frames, from which seed, in which domains.
+
+    ``seed`` is an int >= 0; ``num_sequences`` an int in [1, ``MAX_SEQUENCES``]; ``num_frames`` an
+    int in [1, ``MAX_FRAMES``]; ``domains`` a non-empty tuple of distinct registered domain names.
+    Bools, floats and strings are refused (``ValueError`` naming the field and the value), never
+    coerced.
+    """
 
     seed: int = 0
     num_sequences: int = 4
@@ -40,16 +56,21 @@ class DatasetConfig:
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ValueError(f"DatasetConfig.seed must be a non-negative int; got {self.seed!r}")
-        if self.num_sequences < 1:
-            raise ValueError(f"DatasetConfig.num_sequences must be >= 1; got {self.num_sequences}")
-        if self.num_frames < 1:
-            raise ValueError(f"DatasetConfig.num_frames must be >= 1; got {self.num_frames}")
-        if not self.domains or len(set(self.domains)) != len(self.domains):
-            raise ValueError(f"DatasetConfig.domains must be non-empty and unique; got {self.domains!r}")
-        for d in self.domains:
+        if not is_int(self.seed) or self.seed < 0:
+            raise ValueError(f"DatasetConfig.seed must be an int >= 0; got {self.seed!r}")
+        for name, top in (("num_sequences", MAX_SEQUENCES), ("num_frames", MAX_FRAMES)):
+            value = getattr(self, name)
+            if not is_int(value) or not 1 <= value <= top:
+                raise ValueError(f"DatasetConfig.{name} must be an int in [1, {top}]; got {value!r}")
+        domains = self.domains
+        if (not isinstance(domains, tuple) or not domains or not all(isinstance(d, str) for d in domains)
+                or len(set(domains)) != len(domains)):
+            raise ValueError(f"DatasetConfig.domains must be a non-empty tuple of distinct domain names; "
+                             f"got {domains!r}")
+        for d in domains:
             get_domain(d)  # raises, listing the valid names
+        if not isinstance(self.scenario, ScenarioConfig):
+            raise ValueError(f"DatasetConfig.scenario must be a ScenarioConfig; got {self.scenario!r}")
         if self.scenario.num_frames != self.num_frames:  # the dataset's length governs the scenarios'
             object.__setattr__(self, "scenario", replace(self.scenario, num_frames=self.num_frames))
 

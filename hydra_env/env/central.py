@@ -6,7 +6,16 @@ alignment ``0 NONE, 1 COALIGN, 2 AG_PGO``; smoothing is fixed at construction). 
 :class:`~hydra_env.env.router_features.RouterObservation` ``Dict`` (per-slot feature rows,
 presence, ego features, ``action_mask``); the reward is the step's AP at the config's
 ``reward_iou`` (0.0 on frames without ground truth; ``info["reward_defined"]`` says which).
-Episodes end by truncation when the sequence ends. Registered as ``hydra_env/CentralRouter-v0``:
+Episodes end by truncation when the sequence ends.
+
+An action is ``slots + 1`` integers in 0..2 (an integer array, or integral floats as some RL
+libraries emit; bools and fractions raise ``ValueError``). A route other than DROP for an *empty*
+slot (its ``action_mask`` bits are 0): Gymnasium's contract is that every element of the
+``MultiDiscrete`` action space is a valid action, and unmasked learners (SB3's PPO) sample such
+actions, so by default the route is replaced by DROP and *reported*: ``info["masked_slots"]`` lists
+the slots whose route was replaced (empty when none). ``strict_mask=True`` raises ``ValueError``
+instead. Observations are fresh copies each call; ``step`` before ``reset`` raises ``RuntimeError``.
+Registered as ``hydra_env/CentralRouter-v0``:
 
     import gymnasium, hydra_env
     env = gymnasium.make("hydra_env/CentralRouter-v0", preset="churn", slots=4, pose_noise=0.4)
@@ -22,6 +31,8 @@ import numpy as np
 from gymnasium import spaces
 
 from hydra_env.env.router_features import RouterObservation
+from hydra_env.env.spaces import copy_tree
+from hydra_env.env.types import Route
 from hydra_env.env.wrappers import EGO, FixedSlots, slot_name
 
 __all__ = ["ENV_ID", "CentralRouterEnv"]
@@ -36,12 +47,17 @@ class CentralRouterEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, preset: str = "churn", slots: int = 4, pose_noise: float = 0.0, smoothing: bool = False,
-                 render_mode: str | None = None, config: Any = None, source: Any = None, **overrides: Any) -> None:
+                 render_mode: str | None = None, config: Any = None, source: Any = None, strict_mask: bool = False,
+                 **overrides: Any) -> None:
         import hydra_env
 
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None; got {render_mode!r}")
+        for name, flag in (("smoothing", smoothing), ("strict_mask", strict_mask)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise ValueError(f"CentralRouterEnv: {name} must be a bool; got {flag!r}")
         self.render_mode = render_mode
+        self.strict_mask = bool(strict_mask)
         base = hydra_env.parallel_env(preset, pose_noise=pose_noise, render_mode=render_mode, config=config,
                                       source=source, **overrides)
         self.parallel = FixedSlots(base, slots)
@@ -58,35 +74,55 @@ class CentralRouterEnv(gym.Env):
         return self.parallel.env
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        self.base.check_reset(seed, options)  # raises before anything (Gymnasium's generator included) changes
+        seed = None if seed is None else int(seed)  # Gymnasium's seeding takes python ints only
         super().reset(seed=seed)
         if seed is None and self._obs is None:  # first reset without a seed: draw from Gymnasium's generator
             seed = int(self.np_random.integers(2**31))
         obs, infos = self.parallel.reset(seed=seed, options=options)
         self._obs = self._observe(obs)
-        return self._obs, {"frame": infos[EGO]["frame"], "slots": infos[EGO]["slots"]}
+        return copy_tree(self._obs), {"frame": infos[EGO]["frame"], "slots": infos[EGO]["slots"]}
 
     def step(self, action: Any) -> tuple[dict, float, bool, bool, dict]:
-        if self._obs is None or not self.parallel.agents:
-            raise RuntimeError("step() called before reset() or after the episode ended; call reset()")
-        a = np.asarray(action)
-        integral = a.shape == (self.slots + 1,) and np.issubdtype(a.dtype, np.number) and bool(
-            np.all(np.isfinite(a)) and np.all(a == np.round(a)))
+        if self._obs is None:
+            raise RuntimeError("step() called before reset(); call reset() first")
+        if not self.parallel.agents:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        a = self._parse(action)  # raises before any change
+        masked = [i for i, occupant in enumerate(self.parallel.state_slots.occupants)
+                  if occupant is None and a[i] != Route.DROP]
+        if masked and self.strict_mask:
+            raise ValueError(f"action routes empty slots {masked} (action_mask allows only 0 DROP there); got "
+                             f"{a.tolist()}")
+        actions: dict[str, Any] = {EGO: np.array([int(a[-1]), int(self.smoothing)], dtype=np.int64)}
+        for i in range(self.slots):
+            actions[slot_name(i)] = int(Route.DROP) if i in masked else int(a[i])
+        obs, rewards, _, truncations, infos = self.parallel.step(actions)
+        ego = infos[EGO]
+        info = {"ap": ego.get("ap"), "reward_defined": ego.get("reward_defined"), "routes": ego.get("routes"),
+                "alignment": ego.get("alignment"), "frame": ego.get("frame"), "slots": ego.get("slots"),
+                "masked_slots": masked}
+        truncated = bool(truncations[EGO])
+        if not truncated:
+            self._obs = self._observe(obs)
+        return copy_tree(self._obs), float(rewards[EGO]), False, truncated, info
+
+    def _parse(self, action: Any) -> np.ndarray:
+        """``slots + 1`` integers in 0..2 (integral floats accepted; bools, fractions, NaN refused)."""
+        try:
+            a = np.asarray(action)
+        except Exception:  # noqa: BLE001
+            a = np.asarray(None)
+        has_bool = isinstance(action, (list, tuple)) and any(isinstance(v, (bool, np.bool_)) for v in action)
+        integral = (a.shape == (self.slots + 1,) and np.issubdtype(a.dtype, np.number) and not has_bool
+                    and not np.issubdtype(a.dtype, np.complexfloating)
+                    and bool(np.all(np.isfinite(a)) and np.all(a == np.round(a))))
         if not integral:
             raise ValueError(f"action must be {self.slots + 1} integers [route per slot..., alignment]; got {action!r}")
         if np.any(a < 0) or np.any(a > 2):
             raise ValueError(f"action entries must be in 0..2 (routes 0 DROP 1 LATE 2 INTERMEDIATE, then alignment "
                              f"0 NONE 1 COALIGN 2 AG_PGO); got {a.tolist()}")
-        actions: dict[str, Any] = {EGO: np.array([int(a[-1]), int(self.smoothing)], dtype=np.int64)}
-        for i in range(self.slots):
-            actions[slot_name(i)] = int(a[i])
-        obs, rewards, _, truncations, infos = self.parallel.step(actions)
-        ego = infos[EGO]
-        info = {"ap": ego.get("ap"), "reward_defined": ego.get("reward_defined"), "routes": ego.get("routes"),
-                "alignment": ego.get("alignment"), "frame": ego.get("frame"), "slots": ego.get("slots")}
-        truncated = bool(truncations[EGO])
-        if not truncated:
-            self._obs = self._observe(obs)
-        return self._obs, float(rewards[EGO]), False, truncated, info
+        return a.astype(np.int64)
 
     def _observe(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
         state = self.parallel.state_slots

@@ -15,7 +15,19 @@ net), stage 2 (LATE boxes projected with their poses, merged with stage 1's by r
 ``reward_iou``, the same reward for every live agent (0.0 for agents that joined this step).
 ``infos["ego"]`` has the per-class AP table of the step at 0.3/0.5/0.7, the routes and timings;
 ``infos[a]["truth"]`` the privileged kind of each collaborator; ``env.accumulator`` the episode's
-AP. Invalid actions raise ``ValueError`` (naming agent and value) before anything changes.
+AP. Invalid actions raise ``ValueError`` (naming agent and value) before anything changes: an ego
+action is two ints (a bool such as ``[0, True]`` is refused, not read as 1), a route one int.
+``reset`` takes ``seed`` (None or an int >= 0) and ``options`` (None or a dict whose only key is
+``"sequence"``, an int index); anything else raises ``ValueError`` before the env changes (the one
+exception: PettingZoo's API test probes ``options={"options": 1}``, which is ignored), and
+``step`` before the first ``reset`` raises ``RuntimeError`` saying so.
+
+Nothing returned aliases the env's state: observations and infos are fresh copies every call
+(``features`` too: a writeable ``float32`` copy of the cached map), so a caller may modify them in
+place; ``env.last`` (the last step's boxes and poses, for rendering and analysis) holds read-only
+arrays (``writeable=False``). Construction checks every collaborator's effective domain (its
+``AgentSpec.domain``, else its model's training domain) and the ego's against the frame source's
+domains, so a config that builds never fails mid-episode on a missing scan.
 
 AG-PGO holds each LATE agent's pose to its report with a prior of the agent's nominal localisation
 accuracy (its ``PoseNoise`` std, the same figure the pose smoother uses) when
@@ -27,14 +39,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from hydra_env.collab.alignment import ag_pgo, coalign
+from hydra_env.checks import is_int, seed_error
+from hydra_env.collab.alignment import AlignmentResult, ag_pgo, coalign
 from hydra_env.collab.late import late_fusion
 from hydra_env.collab.smoothing import PoseSmoother
 from hydra_env.config import EnvConfig
@@ -43,16 +57,21 @@ from hydra_env.data.synthetic import SyntheticDataset
 from hydra_env.env.churn import Churn
 from hydra_env.env.perception import Perception
 from hydra_env.env.reward import GroundTruth, StepScore, ground_truth, in_range, score_step
-from hydra_env.env.spaces import (action_space_collaborator, action_space_ego, architecture_index,
+from hydra_env.env.spaces import (action_space_collaborator, action_space_ego, architecture_index, copy_tree,
                                   observation_space_collaborator, observation_space_ego, pack_detections)
 from hydra_env.env.types import Alignment, Collaborator, Route
 from hydra_env.geometry.transforms import se2_compose, se2_relative, wrap_angle
 from hydra_env.metrics import DetectionAccumulator
 from hydra_env.perception.types import Detections
 
-__all__ = ["EGO", "HydraParallelEnv", "StepResult"]
+__all__ = ["EGO", "RESET_OPTIONS", "HydraParallelEnv", "StepResult"]
 
 EGO = "ego"
+RESET_OPTIONS: tuple[str, ...] = ("sequence",)
+"""Keys ``reset(options=...)`` accepts (``"sequence"``: the index of the sequence to play)."""
+_SIGNATURE_PROBE = {"options": 1}
+"""The one foreign ``options`` value tolerated (and ignored): PettingZoo's ``parallel_api_test``
+calls ``reset(seed=0, options={"options": 1})`` to check that ``reset`` takes options."""
 _CORRECTION_FLOOR = np.diag([1e-4, 1e-4, 1e-6])  # m^2, m^2, rad^2: a solved pose is never treated as exact
 _SMOOTHER_STD_FLOOR = np.array([0.05, 0.05, np.deg2rad(0.05)])  # m, m, rad: floor of a report's std in the filter
 
@@ -85,21 +104,17 @@ class HydraParallelEnv(ParallelEnv):
 
     def __init__(self, config: EnvConfig | None = None, source: FrameSource | None = None,
                  render_mode: str | None = None, seed: int | None = None) -> None:
-        self.config = config or EnvConfig()
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None; got {render_mode!r}")
+        _check_arguments(config, source, render_mode, seed)
+        self.config = config if config is not None else EnvConfig()
         self.render_mode = render_mode
         self.source = source if source is not None else SyntheticDataset(self.config.dataset)
-        if source is not None and self.config.sequences is not None:
-            bad = [s for s in self.config.sequences if not 0 <= s < source.num_sequences]
-            if bad:
-                raise ValueError(f"EnvConfig.sequences {bad} out of range for a source of {source.num_sequences}")
+        if source is not None:
+            _check_source_sizes(self.config, source)
         self.perception = Perception(self.source, self.config.ego_model, self.config.cache_entries,
                                      self.config.zoo_dir, self.config.score_threshold, self.config.cache_mb)
         ego = self.perception.ego_info
         self.ego_domain = ego.domain
-        for spec in (*self.config.churn.initial, *self.config.churn.mix):  # fail now on an unknown model
-            self.perception.model_info(spec.model)
+        self._check_domains()  # also fails now on an unknown model
         pool = [f"cav_{i:03d}" for i in range(self.config.max_agents)]
         self.possible_agents = [EGO, *pool]
         self.agents: list[str] = []
@@ -124,6 +139,29 @@ class HydraParallelEnv(ParallelEnv):
         self._smoothed_at: dict[str, float] = {}
         self.last: StepResult | None = None
         self._viewer: Any = None
+        self._was_reset = False
+
+    def _check_domains(self) -> None:
+        """Every agent's effective domain (explicit, else its model's training domain; the ego's
+        model's for the ego) is one the frame source scans: else ``ValueError`` now, not a
+        ``KeyError`` at the step where such an agent first joins."""
+        available = tuple(self.source.config.domains)
+        needs: list[tuple[str, str]] = []  # (who, domain) of every agent the source cannot scan
+        if self.ego_domain not in available:
+            needs.append((f"ego_model {self.config.ego_model!r} (its training domain)", self.ego_domain))
+        churn = self.config.churn
+        for where, specs in (("churn.initial", churn.initial), ("churn.mix", churn.mix)):
+            for spec in specs:
+                domain = spec.domain or self.perception.model_info(spec.model).domain
+                if domain not in available:
+                    how = "its AgentSpec.domain" if spec.domain else "its model's default domain"
+                    needs.append((f"{where} {spec.model!r} ({how})", domain))
+        if needs:
+            listed = "; ".join(f"{who} runs on {domain!r}" for who, domain in needs)
+            wanted = tuple(dict.fromkeys((*available, *(domain for _, domain in needs))))
+            raise ValueError(f"EnvConfig: agents need domains the frame source does not scan (it scans {available}): "
+                             f"{listed}. Add them to DatasetConfig.domains (e.g. domains={wanted}) or give each "
+                             f"AgentSpec a domain the source scans")
 
     # -- spaces -----------------------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Space:
@@ -150,20 +188,38 @@ class HydraParallelEnv(ParallelEnv):
 
     @property
     def collaborators(self) -> Mapping[str, Collaborator]:
-        """The live collaborators (privileged: their true kinds)."""
-        return self.churn.live
+        """The live collaborators (privileged: their true kinds), as a read-only mapping."""
+        return MappingProxyType(self.churn.live)
+
+    def check_reset(self, seed: Any = None, options: Any = None) -> int | None:
+        """Validate ``reset``'s arguments without changing anything: ``ValueError`` naming the
+        argument and value, else the requested sequence (None: drawn). Wrappers call it before
+        touching their own state."""
+        problem = seed_error("reset: seed", seed)
+        if problem:
+            raise ValueError(problem)
+        if options is None:
+            return None
+        if not isinstance(options, Mapping):
+            raise ValueError(f"reset: options must be None or a dict; got {options!r} ({type(options).__name__})")
+        unknown = sorted(str(k) for k in options if k not in RESET_OPTIONS)
+        if unknown and dict(options) != _SIGNATURE_PROBE:
+            raise ValueError(f"reset: unknown options {unknown}; valid keys: {list(RESET_OPTIONS)}")
+        if "sequence" not in options:
+            return None
+        s, n = options["sequence"], self.source.num_sequences
+        if not is_int(s) or not 0 <= s < n:
+            raise ValueError(f"reset: options['sequence'] must be an int in [0, {n}); got {s!r}")
+        return int(s)
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        sequence = self.check_reset(seed, options)  # raises before any change
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         cfg = self.config
-        sequences = cfg.sequences if cfg.sequences is not None else tuple(range(self.source.num_sequences))
-        options = options or {}
-        if "sequence" in options:
-            s = options["sequence"]
-            if not isinstance(s, (int, np.integer)) or not 0 <= int(s) < self.source.num_sequences:
-                raise ValueError(f"reset options['sequence'] must be in [0, {self.source.num_sequences}); got {s!r}")
-            self._sequence = int(s)
+        sequences = cfg.sequences if cfg.sequences is not None else range(self.source.num_sequences)
+        if sequence is not None:
+            self._sequence = sequence
         else:
             self._sequence = int(sequences[int(self._rng.integers(len(sequences)))])
         length = cfg.frames_per_episode
@@ -181,17 +237,20 @@ class HydraParallelEnv(ParallelEnv):
         obs = self._observe()
         self._last_obs = obs
         infos = {a: self._agent_info(a) for a in self.agents}
-        return obs, infos
+        self._was_reset = True
+        return copy_tree(obs), copy_tree(infos)
 
     # -- step -------------------------------------------------------------------------------
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self._was_reset:
+            raise RuntimeError("step() called before the first reset(); call reset() first")
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset()")
         routes, alignment, smoothing = self._parse_actions(actions)  # raises before any change
         t0 = time.perf_counter()
         result = self._fuse_and_score(routes, alignment, smoothing)
         result.timings_ms["step_total"] = (time.perf_counter() - t0) * 1e3
-        self.last = result
+        self.last = _read_only_result(result)
         acting = list(self.agents)
         rewards = dict.fromkeys(acting, result.score.reward)
         terminations = dict.fromkeys(acting, False)
@@ -203,7 +262,7 @@ class HydraParallelEnv(ParallelEnv):
             infos = {a: self._agent_info(a) for a in acting}
             infos[EGO].update(ego_info)
             self.agents = []
-            return obs, rewards, terminations, truncations, infos
+            return copy_tree(obs), rewards, terminations, truncations, copy_tree(infos)
         self._step += 1
         truth = self._truth()
         gone = self.churn.departures(truth, self._step)
@@ -225,9 +284,9 @@ class HydraParallelEnv(ParallelEnv):
         self._last_obs = obs
         infos = {a: self._agent_info(a) for a in self.agents}
         infos[EGO].update(ego_info)
-        obs.update(departed_obs)
+        obs = {**obs, **departed_obs}
         infos.update(departed_info)
-        return obs, rewards, terminations, truncations, infos
+        return copy_tree(obs), rewards, terminations, truncations, copy_tree(infos)
 
     def _parse_actions(self, actions: Mapping[str, Any]) -> tuple[dict[str, Route], Alignment, bool]:
         """Validate the whole action dict; nothing changes before this returns."""
@@ -268,7 +327,13 @@ class HydraParallelEnv(ParallelEnv):
             corrections.update({a: (res.poses[i], res.covariance[i]) for i, a in enumerate(members) if res.corrected[i]})
             iterations["coalign"] = res.iterations
             timings["coalign"] = (time.perf_counter() - t0) * 1e3
-        for a in inter:  # intermediate agents: CoAlign's correction, smoothed if asked
+        if alignment == Alignment.AG_PGO and inter and cfg.agpgo_intermediate:  # extension: before stage 1
+            t0 = time.perf_counter()
+            res = self._align_to(p.ego_alone(s, t, self.ego_domain), inter, reported)
+            corrections.update({a: (res.poses[i], res.covariance[i]) for i, a in enumerate(inter) if res.corrected[i]})
+            iterations["ag_pgo_intermediate"] = res.iterations
+            timings["ag_pgo_intermediate"] = (time.perf_counter() - t0) * 1e3
+        for a in inter:  # intermediate agents: CoAlign's (or AG-PGO's) correction, smoothed if asked
             poses[a] = self._pose_for(a, reported[a], corrections.get(a), smoothing)
         t0 = time.perf_counter()
         if inter:
@@ -279,8 +344,7 @@ class HydraParallelEnv(ParallelEnv):
         timings["stage1"] = (time.perf_counter() - t0) * 1e3
         if alignment == Alignment.AG_PGO and late:  # after stage 1: its boxes anchor the late agents
             t0 = time.perf_counter()
-            prior_std = np.array([self._nominal_std(a) for a in late]) if cfg.agpgo_prior else None
-            res = ag_pgo(stage1, [(self._message(a).detections, reported[a]) for a in late], prior_std=prior_std)
+            res = self._align_to(stage1, late, reported)
             corrections.update({a: (res.poses[i], res.covariance[i]) for i, a in enumerate(late) if res.corrected[i]})
             iterations["ag_pgo"] = res.iterations
             timings["ag_pgo"] = (time.perf_counter() - t0) * 1e3
@@ -301,6 +365,12 @@ class HydraParallelEnv(ParallelEnv):
         true = {a: self._relative_true(a, truth) for a in routes}
         return StepResult(stage1, final, gt, score, routes, reported, true, poses, alignment, smoothing, iterations,
                           timings)
+
+    def _align_to(self, anchors: Detections, agents: list[str], reported: dict[str, np.ndarray]) -> AlignmentResult:
+        """AG-PGO of ``agents``' own boxes at their reported poses against fixed ego-frame ``anchors``
+        (with each agent's nominal-accuracy prior when ``agpgo_prior``)."""
+        prior_std = np.array([self._nominal_std(a) for a in agents]) if self.config.agpgo_prior else None
+        return ag_pgo(anchors, [(self._message(a).detections, reported[a]) for a in agents], prior_std=prior_std)
 
     def _pose_for(self, agent: str, reported: np.ndarray, correction: tuple[np.ndarray, np.ndarray] | None,
                   smoothing: bool) -> np.ndarray:
@@ -382,8 +452,8 @@ class HydraParallelEnv(ParallelEnv):
                 "architecture": architecture_index(msg.info),
                 "action_mask": np.ones(3, dtype=np.int8),
             }
-            if cfg.observe_features:
-                o["features"] = p.adapted(s, t, e, c.model, c.domain).numpy().astype(np.float32, copy=False)
+            if cfg.observe_features:  # a read-only view of the cache here; what step/reset return is a copy
+                o["features"] = _read_only(p.adapted(s, t, e, c.model, c.domain).numpy().astype(np.float32, copy=False))
             obs[a] = o
         return obs
 
@@ -428,6 +498,58 @@ class HydraParallelEnv(ParallelEnv):
             self._viewer = None
 
 
+def _check_arguments(config: Any, source: Any, render_mode: Any, seed: Any) -> None:
+    """The constructor's arguments, checked before anything is built (``ValueError`` naming each)."""
+    if config is not None and not isinstance(config, EnvConfig):
+        hint = f"; for a preset pass preset={config!r} to hydra_env.parallel_env" if isinstance(config, str) else ""
+        raise ValueError(f"config must be an EnvConfig or None; got {config!r} ({type(config).__name__}){hint}")
+    if source is not None and not isinstance(source, FrameSource):
+        raise ValueError(f"source must be a FrameSource (e.g. a SyntheticDataset or DiskDataset) or None; got "
+                         f"{type(source).__name__}")
+    modes = HydraParallelEnv.metadata["render_modes"]
+    if render_mode is not None and (not isinstance(render_mode, str) or render_mode not in modes):
+        raise ValueError(f"render_mode must be one of {modes} or None; got {render_mode!r}")
+    problem = seed_error("HydraParallelEnv: seed", seed)
+    if problem:
+        raise ValueError(problem)
+
+
+def _check_source_sizes(config: EnvConfig, source: FrameSource) -> None:
+    """``sequences`` and the episode length fit a frame source other than the config's dataset."""
+    if config.sequences is not None:
+        bad = [s for s in config.sequences if not 0 <= s < source.num_sequences]
+        if bad:
+            raise ValueError(f"EnvConfig.sequences {bad} out of range for a source of {source.num_sequences}")
+    if config.frames_per_episode > source.num_frames:
+        raise ValueError(f"EnvConfig: an episode of {config.frames_per_episode} frames (episode_length, else "
+                         f"dataset.num_frames) exceeds the source's {source.num_frames} frames per sequence; set "
+                         f"episode_length <= {source.num_frames} or dataset=source.config")
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """``array`` itself, flagged not writeable (a view's flag: the memory it views is not touched)."""
+    array.flags.writeable = False
+    return array
+
+
+def _read_only_copy(array: np.ndarray) -> np.ndarray:
+    return _read_only(np.array(array, copy=True))
+
+
+def _read_only_detections(d: Detections) -> Detections:
+    """A read-only copy (the original may be a perception-cache entry)."""
+    return Detections(_read_only_copy(d.boxes), _read_only_copy(d.scores), _read_only_copy(d.labels))
+
+
+def _read_only_result(r: StepResult) -> StepResult:
+    """``r`` with read-only copies of its arrays, as ``env.last`` exposes it: stage 1 may be a cache
+    entry and the final boxes went into the accumulator, so a caller must not write them."""
+    gt = GroundTruth(*(_read_only_copy(getattr(r.gt, f.name)) for f in fields(r.gt)))
+    poses = {name: {a: _read_only_copy(p) for a, p in getattr(r, name).items()} for name in ("reported", "true", "used")}
+    return replace(r, stage1=_read_only_detections(r.stage1), final=_read_only_detections(r.final), gt=gt,
+                   routes=dict(r.routes), iterations=dict(r.iterations), timings_ms=dict(r.timings_ms), **poses)
+
+
 def _rotate_cov(cov: np.ndarray, yaw: float) -> np.ndarray:
     """An ego-frame pose covariance expressed in the world frame (rotate its x, y block by ``yaw``)."""
     c, s_ = np.cos(yaw), np.sin(yaw)
@@ -448,12 +570,18 @@ def _discrete(agent: str, value: Any, n: int, what: str) -> int:
     return int(v)
 
 
+def _has_bool(value: Any) -> bool:
+    """Whether a list/tuple action holds a bool (numpy would turn ``[0, True]`` into ints)."""
+    return isinstance(value, (list, tuple)) and any(isinstance(v, (bool, np.bool_)) for v in value)
+
+
 def _ego_action(value: Any) -> tuple[Alignment, int]:
+    """``[alignment, smoothing]`` from 2 integers (a list, tuple or integer array; no bools)."""
     try:
         arr = np.asarray(value)
     except Exception:  # noqa: BLE001
         arr = None
-    if arr is None or arr.shape != (2,) or not np.issubdtype(arr.dtype, np.integer):
+    if arr is None or arr.shape != (2,) or not np.issubdtype(arr.dtype, np.integer) or _has_bool(value):
         raise ValueError(f"agent 'ego': action must be 2 integers [alignment (0 NONE, 1 COALIGN, 2 AG_PGO), "
                          f"smoothing (0/1)]; got {value!r}")
     a, sm = int(arr[0]), int(arr[1])

@@ -7,19 +7,43 @@ architecture it claims (index into ``ARCHITECTURES``); ``action_mask`` over its 
 routes; optionally its feature map adapted to the ego's grid. Ego observation: its own boxes,
 labels and mask, the number of live collaborators and ``action_mask``, a tuple of masks over its
 ``MultiDiscrete([3, 2])`` action (alignment, smoothing) as Gymnasium's ``sample(mask=...)`` takes.
+
+:func:`copy_tree` is how the env and its wrappers hand observations and infos out: fresh,
+writeable copies that share no memory with anything the env keeps.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
+import torch
 from gymnasium import spaces
 
 from hydra_env.perception.types import ARCHITECTURES, Detections, ModelInfo
 
-__all__ = ["action_space_collaborator", "action_space_ego", "observation_space_collaborator",
+__all__ = ["action_space_collaborator", "action_space_ego", "copy_tree", "observation_space_collaborator",
            "observation_space_ego", "pack_detections"]
 
 _BOX = np.float32
+
+
+def copy_tree(value: Any) -> Any:
+    """A deep copy of an observation or info tree: dicts, lists and tuples rebuilt, numpy arrays
+    copied (writeable, even from a read-only view), torch tensors turned into numpy copies;
+    immutable leaves (numbers, strings, None, numpy scalars, enums) kept as they are."""
+    if isinstance(value, np.ndarray):
+        return np.array(value, copy=True)
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().numpy().copy()
+    if isinstance(value, Mapping):
+        return {k: copy_tree(v) for k, v in value.items()}
+    if isinstance(value, tuple):
+        return tuple(copy_tree(v) for v in value)
+    if isinstance(value, list):
+        return [copy_tree(v) for v in value]
+    return value
 
 
 def _det_spaces(prefix: str, k: int) -> dict[str, spaces.Space]:

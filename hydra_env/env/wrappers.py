@@ -4,7 +4,8 @@ Agents are ``ego`` and ``slot_0 .. slot_{N-1}``, all present for the whole episo
 one live collaborator at a time (:class:`hydra_env.env.slots.SlotAssigner`: stable over its stay,
 lowest free slot on arrival); its observation is the collaborator's plus ``active`` and ``fresh``
 flags (``MultiBinary(1)`` each). An empty slot observes zeros with ``action_mask = [1, 0, 0]``:
-only DROP; whatever it is sent is ignored (range-checked). Collaborators beyond ``slots`` wait
+only DROP (or no action at all); LATE or INTERMEDIATE for it raise ``ValueError``, as does any
+route that is not an int in 0..2 (a bool or a float is refused). Collaborators beyond ``slots`` wait
 unslotted and are routed DROP (listed in ``infos["ego"]["unslotted"]``). Every agent gets the
 team reward; nobody terminates: the episode ends with ``truncations`` True for all.
 
@@ -15,6 +16,9 @@ slots: ``active``), which is what TorchRL's ``PettingZooWrapper`` can stack into
 concatenated choices of its ``MultiDiscrete([3, 2])`` action (TorchRL's convention) instead of
 the tuple of per-component masks Gymnasium's ``sample(mask=...)`` takes (PettingZoo's api test).
 For TorchRL use both: ``FixedSlots(env, 4, numeric_infos=True, flat_ego_mask=True)``.
+
+Observations and infos are fresh copies (as the env's are): modifying them changes nothing.
+``step`` before the first ``reset`` raises ``RuntimeError``; a rejected ``step`` changes nothing.
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from hydra_env.checks import is_int
 from hydra_env.env.slots import SlotAssigner, SlotState
+from hydra_env.env.spaces import copy_tree
 from hydra_env.env.types import Route
 
 __all__ = ["FixedSlots", "slot_name"]
@@ -36,6 +42,18 @@ EGO = "ego"
 
 def slot_name(i: int) -> str:
     return f"slot_{i}"
+
+
+def _route(name: str, value: Any) -> int:
+    """A slot's route: an int (python, numpy, or a one-element integer array / tensor) in 0..2.
+    Bools and floats are refused rather than coerced (``True`` is not LATE, ``1.0`` not an int)."""
+    v = value
+    if hasattr(v, "shape") and np.size(v) == 1 and not isinstance(v, np.generic):  # ndarray or tensor
+        arr = np.asarray(v.detach().cpu() if hasattr(v, "detach") else v)
+        v = arr.reshape(()).item() if np.issubdtype(arr.dtype, np.integer) else value
+    if not is_int(v) or not 0 <= v < 3:
+        raise ValueError(f"{name}: route must be 0 (DROP), 1 (LATE) or 2 (INTERMEDIATE); got {value!r}")
+    return int(v)
 
 
 def _zeros(space: spaces.Space) -> Any:
@@ -53,6 +71,9 @@ class FixedSlots(ParallelEnv):
     """Wrap a :class:`~hydra_env.env.parallel_env.HydraParallelEnv` (see the module docstring)."""
 
     def __init__(self, env: Any, slots: int = 4, numeric_infos: bool = False, flat_ego_mask: bool = False) -> None:
+        for name, flag in (("numeric_infos", numeric_infos), ("flat_ego_mask", flat_ego_mask)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise ValueError(f"FixedSlots: {name} must be a bool; got {flag!r}")
         self.env = env
         self.numeric_infos = bool(numeric_infos)
         self.flat_ego_mask = bool(flat_ego_mask)
@@ -62,6 +83,7 @@ class FixedSlots(ParallelEnv):
         self.render_mode = env.render_mode
         self.possible_agents = [EGO, *(slot_name(i) for i in range(slots))]
         self.agents: list[str] = []
+        self._was_reset = False
         collab = next(a for a in env.possible_agents if a != EGO)
         base = env.observation_space(collab)
         self._slot_obs_space = spaces.Dict({**base.spaces, "active": spaces.MultiBinary(1),
@@ -99,13 +121,16 @@ class FixedSlots(ParallelEnv):
 
     # -- api --------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        obs, infos = self.env.reset(seed=seed, options=options)
+        obs, infos = self.env.reset(seed=seed, options=options)  # validates before changing anything
         self.assigner.reset()
         state = self.assigner.update(self.env.agents)
         self.agents = list(self.possible_agents)
+        self._was_reset = True
         return self._slot_obs(obs, state), self._slot_infos(infos, state, None)
 
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self._was_reset:
+            raise RuntimeError("step() called before the first reset(); call reset() first")
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset()")
         under = self._underlying_actions(actions)  # raises before any change
@@ -138,14 +163,10 @@ class FixedSlots(ParallelEnv):
                 if occupant is not None:
                     raise ValueError(f"missing the action of {name} (holds {occupant})")
                 continue
-            value = actions[name]
-            try:
-                route = int(value)
-                valid = np.ndim(value) == 0 and route == value and 0 <= route < 3
-            except (TypeError, ValueError):
-                valid = False
-            if not valid:
-                raise ValueError(f"{name}: route must be 0 (DROP), 1 (LATE) or 2 (INTERMEDIATE); got {value!r}")
+            route = _route(name, actions[name])
+            if occupant is None and route != Route.DROP:
+                raise ValueError(f"{name}: the slot is empty (action_mask [1, 0, 0]): its route must be 0 (DROP); "
+                                 f"got {actions[name]!r}")
             if occupant is not None:
                 under[occupant] = route
         for a in state.overflow:
@@ -153,13 +174,14 @@ class FixedSlots(ParallelEnv):
         return under
 
     def _slot_obs(self, obs: Mapping[str, Any], state: SlotState) -> dict[str, Any]:
+        """Per-slot observations built from the env's (fresh) ones; empty slots get copies of zeros."""
         ego = obs[EGO]
         if self.flat_ego_mask:
             ego = {**ego, "action_mask": np.concatenate([np.asarray(m, dtype=np.int8) for m in ego["action_mask"]])}
         out: dict[str, Any] = {EGO: ego}
         for i, occupant in enumerate(state.occupants):
             if occupant is None:
-                out[slot_name(i)] = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self._empty.items()}
+                out[slot_name(i)] = copy_tree(self._empty)
             else:
                 out[slot_name(i)] = {**obs[occupant], "active": np.ones(1, dtype=np.int8),
                                      "fresh": np.array([int(state.fresh[i])], dtype=np.int8)}
