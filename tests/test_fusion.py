@@ -463,3 +463,73 @@ def test_init_identity_makes_a_lone_agent_pass_through() -> None:
     assert all(float(conv.weight.grad.abs().sum()) > 0 for conv in fusion.shrink[1:])
     with pytest.raises(ValueError, match=r"\(N, 8, H, W\)"):
         fusion.init_identity(maps[:, :4])
+
+
+# ----------------------------------------------------------------------------- residual fusion
+
+
+def _residual_net(seed: int = 0) -> PyramidFusion:
+    """A residual fusion with a non-zero (random) correction, as after training."""
+    torch.manual_seed(seed)
+    net = PyramidFusion(8, SMALL, channels=(8, 12, 16), residual=True).eval()
+    with torch.no_grad():
+        for conv in net.shrink:
+            conv.weight.normal_(0.0, 0.2)
+        net.residual_scale.uniform_(0.5, 2.0)
+    return net
+
+
+def test_residual_fusion_of_a_lone_agent_is_its_map_bit_for_bit() -> None:
+    """With no collaborator (or only masked-out ones at no cell) the fused map *is* the ego's map,
+    whatever the weights: the detector's head then decodes it exactly as the detector does."""
+    net = _residual_net()
+    x = agent_maps(1, SMALL, 8, seed=9)
+    with torch.no_grad():
+        assert torch.equal(net(x).fused, x)
+        assert torch.equal(net(x, torch.ones(1, 1, SMALL.ny, SMALL.nx)).fused, x)
+        both = net([x, agent_maps(3, SMALL, 8, seed=10)]).fused
+    assert torch.equal(both[:1], x) and not torch.equal(both[1:], x)
+
+
+def test_residual_fusion_adds_the_decoded_difference_to_the_ego_map() -> None:
+    """Hand-assembled: relu(ego + scale * D(fused_s - ego_s)), D the linear top-down decoder."""
+    net = _residual_net(1)
+    x = agent_maps(2, SMALL, 8, seed=11)
+    valid = warp_mask(SMALL, [(0.0, 0.0, 0.0), (10.0, -4.0, 0.4)])
+    with torch.no_grad():
+        out = net(x, valid).fused
+        pyramid = net.multiscale(x)
+        logits = [head(p) for head, p in zip(net.confidence, pyramid)]
+        diffs = []
+        for p, lg, s in zip(pyramid, logits, net.strides):
+            v = valid if s == 1 else F.max_pool2d(valid, s)
+            w = masked_agent_softmax(torch.sigmoid(lg), v)
+            diffs.append((w * p).sum(0, keepdim=True) - p[:1])
+        t = net.shrink[2](diffs[2])
+        t = net.shrink[1](diffs[1]) + F.interpolate(t, size=diffs[1].shape[-2:], mode="bilinear", align_corners=False)
+        t = net.shrink[0](diffs[0]) + F.interpolate(t, size=diffs[0].shape[-2:], mode="bilinear", align_corners=False)
+        expect = F.relu(x[:1] + net.residual_scale * t)
+    torch.testing.assert_close(out, expect, atol=1e-5, rtol=1e-5)
+
+
+def test_residual_fusion_starts_as_the_identity_and_learns() -> None:
+    """init_identity zeroes the correction and sets its scale to the maps' std; gradients reach the
+    whole pyramid once the shrink has moved off zero."""
+    torch.manual_seed(0)
+    net = PyramidFusion(8, SMALL, channels=(8, 12, 16), residual=True).train()
+    x = agent_maps(3, SMALL, 8, seed=12)
+    net.init_identity(x)
+    torch.testing.assert_close(net.residual_scale.flatten(), x.double().std(dim=(0, 2, 3), correction=0).float())
+    valid = warp_mask(SMALL, [(0.0, 0.0, 0.0), (20.0, 0.0, 0.5), (-10.0, 30.0, 2.0)])
+    assert torch.equal(net(x, valid).fused, x[:1])
+    assert not hasattr(net, "shrink_norm")
+    with torch.no_grad():
+        for conv in net.shrink:
+            conv.weight.normal_(0.0, 0.1)
+    targets = (torch.rand(3, 1, SMALL.ny, SMALL.nx) > 0.9).float()
+    out = net(x, valid)
+    (out.fused.square().mean() + foreground_loss(out.logits, targets)).backward()
+    missing = [n for n, p in net.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
+    assert not missing
+    with pytest.raises(TypeError, match="residual"):
+        PyramidFusion(8, SMALL, residual=1)  # type: ignore[arg-type]

@@ -14,7 +14,8 @@ from hydra_env.perception.fusion import PyramidFusion
 from hydra_env.perception.fusion_data import (FusionGroup, cache_frames, draw_groups, group_truth, neighbours,
                                               relative_poses)
 from hydra_env.perception.grid import BEVGrid
-from hydra_env.perception.train_fusion import FusionTrainConfig, evaluate_groups, fusion_batch_loss, train_fusion
+from hydra_env.perception.train_fusion import (FusionTrainConfig, evaluate_groups, fusion_batch_loss, fusion_options_of,
+                                               train_fusion)
 
 GRID = BEVGrid(cell=0.8)
 DATA = DatasetConfig(seed=11, num_sequences=1, num_frames=4, domains=("d0",))
@@ -137,9 +138,29 @@ def test_a_frozen_fused_head_stays_the_detectors_head(frames, detector, tmp_path
 
 def _model_on(detector: Detector, cfg: FusionTrainConfig) -> CollaborativeModel:
     torch.manual_seed(cfg.seed)
-    model = CollaborativeModel(detector, {"weighting": cfg.weighting})
+    model = CollaborativeModel(detector, fusion_options_of(cfg))
     model.detector.requires_grad_(False)
     return model
+
+
+def test_residual_fusion_with_a_frozen_head_alone_is_the_detector(frames, detector, tmp_path, monkeypatch):
+    """Residual fusion + frozen head: after training, the fused path on the ego's map alone gives the
+    detector's very boxes and scores, while collaborators do change the output."""
+    from hydra_env.perception import train_fusion as tf
+
+    monkeypatch.setattr(tf, "build_model", lambda cfg, zoo_dir=None: _model_on(detector, cfg))
+    model, _, _ = train_fusion(FusionTrainConfig(out_dir=str(tmp_path), steps=3, batch_size=2, val_groups=2,
+                                                 head_lr_scale=0.0, residual=True),
+                               progress=False, frames=frames, val_frames=frames)
+    assert any(bool(c.weight.abs().sum() > 0) for c in model.fusion.shrink)  # the correction moved off zero
+    for fr in frames:
+        ego = fr.maps[0].float()
+        alone, single = model.fuse(ego, [], np.zeros((0, 3))), detector.decode(ego)
+        np.testing.assert_array_equal(alone.boxes, single.boxes)
+        np.testing.assert_array_equal(alone.scores, single.scores)
+    fr = frames[0]
+    with_one = model.fuse(fr.maps[0].float(), [fr.maps[1].float()], relative_poses(fr, FusionGroup(0, 0, (1,))))
+    assert not np.array_equal(with_one.scores, detector.decode(fr.maps[0].float()).scores)
 
 
 def test_train_config_validation():

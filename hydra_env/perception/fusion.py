@@ -15,6 +15,13 @@ fusion, all already warped into the ego frame (:func:`hydra_env.perception.warp.
    conv + BN + ReLU to ``in_channels`` channels, so the fused map has the ego encoder's shape and
    the ego's single-agent head design applies to it.
 
+``residual=True`` (an extension beyond HEAL, see ``docs/benchmarks.md``) makes the collaborators
+*add* to the ego's map instead of replacing it: ``fused = relu(ego + s * D(f - e))`` where, per
+scale, ``f`` is the fused and ``e`` the ego's own pyramid features, ``D`` the same top-down
+upsample + 1x1 shrink (no BN) and ``s`` a fixed per-channel scale (the encoder maps' std). With no
+collaborator ``f == e`` exactly, so the fused map *is* the ego's map and the detector's head decodes
+it exactly as the detector does; the shrink starts at zero, so training starts there too.
+
 The confidence logits are supervised with :func:`foreground_loss` (HEAL's occupancy loss: focal
 loss on max-pooled foreground targets, scale weights 0.4, 0.2, 0.1).
 
@@ -188,7 +195,8 @@ class PyramidFusion(nn.Module):
     stride and number of residual blocks (scale 0 must have stride 1; its blocks are depthwise
     only); ``weighting`` picks HEAL's ``softmax(sigmoid(logit))``, ``softmax(logit)`` or ``max``
     (F-Cooper's per-cell maxout over agents; the confidence maps then only serve the loss);
-    ``confidence_prior`` sets the confidence heads' initial foreground probability.
+    ``confidence_prior`` sets the confidence heads' initial foreground probability; ``residual``
+    makes the output the ego's map plus the collaborators' correction (see the module docstring).
     """
 
     def __init__(
@@ -200,10 +208,13 @@ class PyramidFusion(nn.Module):
         blocks: Sequence[int] = (0, 1, 1),
         weighting: Literal["sigmoid", "logit", "max"] = "sigmoid",
         confidence_prior: float = 0.1,
+        residual: bool = False,
     ) -> None:
         super().__init__()
         _check_pyramid(in_channels, grid, channels, strides, blocks, weighting)
-        self.in_channels, self.grid, self.weighting = in_channels, grid, weighting
+        if not isinstance(residual, bool):
+            raise TypeError(f"PyramidFusion: residual must be a bool; got {residual!r}")
+        self.in_channels, self.grid, self.weighting, self.residual = in_channels, grid, weighting, residual
         self.channels, self.strides = tuple(channels), tuple(strides)
         cins, prev = (in_channels, *channels[:-1]), (1, *strides[:-1])
         self.stages = nn.ModuleList(
@@ -214,7 +225,12 @@ class PyramidFusion(nn.Module):
         for head in self.confidence:
             nn.init.constant_(head.bias, -math.log((1.0 - confidence_prior) / confidence_prior))
         self.shrink = nn.ModuleList(Conv1x1(c, in_channels, bias=False) for c in channels)
-        self.shrink_norm = nn.BatchNorm2d(in_channels)
+        if residual:
+            for conv in self.shrink:  # the correction starts at zero: the fused map is the ego's
+                nn.init.zeros_(conv.weight)
+            self.register_buffer("residual_scale", torch.ones(1, in_channels, 1, 1))
+        else:
+            self.shrink_norm = nn.BatchNorm2d(in_channels)
 
     @property
     def out_channels(self) -> int:
@@ -229,12 +245,19 @@ class PyramidFusion(nn.Module):
         per-channel mean and std of ``features (N, C, H, W)`` (a batch of real encoder maps, which
         end in a ReLU). Then a head copied from the single-agent detector decodes the fused map
         exactly as the detector does, and joint training starts from the detector's accuracy
-        instead of a random fused head.
+        instead of a random fused head. A residual fusion is the identity by construction; here it
+        only sets its correction's per-channel scale to the maps' std (and zeroes the correction).
         """
-        if self.stages[0].project is not None or len(self.stages[0].blocks):
-            raise ValueError("init_identity: scale 0 must be the input map itself (no projection, no blocks)")
         if features.ndim != 4 or features.shape[1] != self.in_channels:
             raise ValueError(f"init_identity: features must be (N, {self.in_channels}, H, W); got {tuple(features.shape)}")
+        if self.residual:
+            std = features.double().std(dim=(0, 2, 3), correction=0).clamp(min=1e-3)
+            self.residual_scale.copy_(std.view(1, -1, 1, 1).to(self.residual_scale.dtype))
+            for conv in self.shrink:
+                conv.weight.zero_()
+            return
+        if self.stages[0].project is not None or len(self.stages[0].blocks):
+            raise ValueError("init_identity: scale 0 must be the input map itself (no projection, no blocks)")
         eye = torch.eye(self.in_channels, dtype=self.shrink[0].weight.dtype)
         self.shrink[0].weight.copy_(eye.view(self.in_channels, self.in_channels, 1, 1))
         for conv in self.shrink[1:]:
@@ -260,7 +283,32 @@ class PyramidFusion(nn.Module):
         pyramid = self.multiscale(x)
         logits = [head(p) for head, p in zip(self.confidence, pyramid)]
         fused = [self._fuse_scale(p, lg, masks, counts, s) for p, lg, s in zip(pyramid, logits, self.strides)]
+        if self.residual:
+            return FusionOutput(self._add_correction(x, pyramid, fused, counts), logits)
         return FusionOutput(self.decode(fused), logits)
+
+    def _add_correction(self, x: torch.Tensor, pyramid: list[torch.Tensor], fused: list[torch.Tensor],
+                        counts: list[int]) -> torch.Tensor:
+        """Residual output ``relu(ego + scale * D(fused - ego's pyramid))`` per sample; a sample with
+        one agent gets its map back unchanged (no arithmetic on it at all)."""
+        first = torch.tensor([0, *counts[:-1]]).cumsum(0)
+        ego = x[first]
+        multi = torch.tensor([c > 1 for c in counts])
+        if not bool(multi.any()):
+            return ego.clone()
+        rows = first[multi]
+        diffs = [f[multi] - p[rows] for f, p in zip(fused, pyramid)]
+        correction = self._linear_decode(diffs).mul_(self.residual_scale)
+        out = ego.clone()
+        out[multi] = (ego[multi] + correction).relu_()
+        return out
+
+    def _linear_decode(self, fused: list[torch.Tensor]) -> torch.Tensor:
+        """The top-down upsample + 1x1 shrink of :meth:`decode` without its BN and ReLU."""
+        t = self.shrink[-1](fused[-1])
+        for conv, f in zip(reversed(self.shrink[:-1]), reversed(fused[:-1])):
+            t = conv(f).add_(F.interpolate(t, size=f.shape[-2:], mode="bilinear", align_corners=False))
+        return t
 
     def multiscale(self, x: torch.Tensor) -> list[torch.Tensor]:
         """Per-agent feature maps at every scale, ``[(N, channels[s], H / stride_s, W / stride_s)]``."""
@@ -278,10 +326,7 @@ class PyramidFusion(nn.Module):
         with a 1x1 conv, so this is the concat + shrink with scale ``s`` upsampled by successive
         bilinear steps, while only one ``C_out``-channel map is ever upsampled per step.
         """
-        t = self.shrink[-1](fused[-1])
-        for conv, f in zip(reversed(self.shrink[:-1]), reversed(fused[:-1])):
-            t = conv(f).add_(F.interpolate(t, size=f.shape[-2:], mode="bilinear", align_corners=False))
-        return self.shrink_norm(t).relu_()
+        return self.shrink_norm(self._linear_decode(fused)).relu_()
 
     def agent_weights(self, logits: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
         """``(N, 1, h, w)`` per-pixel fusion weights of one sample's agents at one scale."""

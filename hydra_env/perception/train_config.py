@@ -7,7 +7,7 @@ from typing import Any
 
 from hydra_env.data.synthetic import DatasetConfig
 
-__all__ = ["COLLAB_STEPS", "FUSION_STEPS", "FUSION_WEIGHTING", "TrainConfig", "TRAIN_DATA_SEED", "VAL_DATA_SEED"]
+__all__ = ["COLLAB_STEPS", "FUSION_HEAD_LR_SCALE", "FUSION_RESIDUAL", "FUSION_STEPS", "FUSION_WEIGHTING", "TrainConfig", "TRAIN_DATA_SEED", "VAL_DATA_SEED"]
 
 TRAIN_DATA_SEED = 1000
 """Dataset seed of the training split (every model of one domain sees the same scenes)."""
@@ -17,6 +17,12 @@ FUSION_STEPS = 3000
 """Default steps of the fusion net on the frozen detector's cached maps (``--fusion-steps``)."""
 FUSION_WEIGHTING = "sigmoid"
 """Default per-cell agent weighting of the pyramid fusion (``--fusion-weighting``)."""
+FUSION_RESIDUAL = True
+"""Default: collaborators add a correction to the ego's map, so the fused path alone is the
+detector (``--fusion-residual`` / ``--no-fusion-residual``; see :class:`PyramidFusion`)."""
+FUSION_HEAD_LR_SCALE = 0.0
+"""Default learning rate of the fused head relative to the fusion net's (``--fusion-head-lr-scale``);
+0 keeps it the detector's head (HEAL's backward alignment)."""
 VAL_DATA_SEED = 9000
 """Dataset seed of the held-out validation split (scenarios never seen in training)."""
 

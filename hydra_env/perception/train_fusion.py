@@ -39,10 +39,10 @@ from hydra_env.perception.fusion import foreground_loss
 from hydra_env.perception.fusion_data import (CachedFrame, FusionGroup, cache_frames, draw_groups, group_truth,
                                               member_boxes, relative_poses)
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
-from hydra_env.perception.train_config import TRAIN_DATA_SEED, VAL_DATA_SEED
+from hydra_env.perception.train_config import FUSION_HEAD_LR_SCALE, FUSION_RESIDUAL, TRAIN_DATA_SEED, VAL_DATA_SEED
 from hydra_env.perception.types import Detections
 
-__all__ = ["FusionTrainConfig", "evaluate_groups", "fusion_batch_loss", "train_fusion"]
+__all__ = ["FusionTrainConfig", "evaluate_groups", "fusion_batch_loss", "fusion_options_of", "train_fusion"]
 
 
 @dataclass(frozen=True)
@@ -65,11 +65,14 @@ class FusionTrainConfig:
     """Share of groups with no collaborator (keeps the fused path alone as good as the detector)."""
     pose_noise_levels: tuple[float, ...] = (0.0, 0.0, 0.2, 0.4)
     """Per group one sigma is drawn from these (metres and degrees, the CoAlign convention)."""
-    head_lr_scale: float = 1.0
+    head_lr_scale: float = FUSION_HEAD_LR_SCALE
     """Learning rate of the fused head relative to the fusion net's; 0 freezes it as the copy of the
     detector's head (HEAL's backward alignment: the fusion net must write maps that head reads)."""
     weighting: str = "sigmoid"
     """PyramidFusion weighting: HEAL's ``sigmoid``, ``logit`` or ``max`` (see :class:`PyramidFusion`)."""
+    residual: bool = FUSION_RESIDUAL
+    """Collaborators add a correction to the ego's map (with a frozen head, the fused path alone is
+    then the detector exactly); False is HEAL's fusion, which replaces the map."""
     seed: int = 0
     max_minutes: float | None = None
     """Stop (with a checkpoint) after this much training time; a rerun resumes."""
@@ -87,6 +90,8 @@ class FusionTrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"FusionTrainConfig.{name} must be an int >= 1; got {v!r}")
+        if not isinstance(self.residual, bool):
+            raise ValueError(f"FusionTrainConfig.residual must be a bool; got {self.residual!r}")
         if not (isinstance(self.head_lr_scale, (int, float)) and 0.0 <= self.head_lr_scale):
             raise ValueError(f"FusionTrainConfig.head_lr_scale must be a number >= 0; got {self.head_lr_scale!r}")
         if not 0.0 <= self.alone_fraction < 1.0:
@@ -193,11 +198,16 @@ def _load_checkpoint(run: Path, model: CollaborativeModel, optim: torch.optim.Op
     return int(state["step"]), float(state["elapsed_s"])
 
 
+def fusion_options_of(cfg: FusionTrainConfig) -> dict:
+    """The PyramidFusion keyword arguments ``cfg`` asks for (what the zoo card records)."""
+    return {"weighting": cfg.weighting, "residual": cfg.residual, **cfg.fusion_options}
+
+
 def build_model(cfg: FusionTrainConfig, zoo_dir: str | None = None) -> CollaborativeModel:
     """The collaborative model on the frozen zoo detector ``cfg.base``, fusion options from ``cfg``."""
     from hydra_env.perception import zoo
 
-    model = CollaborativeModel(zoo.load(cfg.base, zoo_dir), {"weighting": cfg.weighting, **cfg.fusion_options})
+    model = CollaborativeModel(zoo.load(cfg.base, zoo_dir), fusion_options_of(cfg))
     model.detector.requires_grad_(False)
     return model
 
