@@ -394,7 +394,7 @@ def _add_collab_steps(p: argparse.ArgumentParser) -> None:
                    help=f"how the pyramid fusion weighs agents per cell (default {FUSION_WEIGHTING})")
     p.add_argument("--fusion-residual", action=argparse.BooleanOptionalAction, default=FUSION_RESIDUAL,
                    help="collaborators add a correction to the ego's map, so the fused path alone is the ego's "
-                   f"map (default {FUSION_RESIDUAL}; --no-fusion-residual is HEAL's fusion)")
+                   f"map (default {FUSION_RESIDUAL}: HEAL's fusion, which replaces it)")
     p.add_argument("--fusion-head-lr-scale", type=_non_negative_float, default=FUSION_HEAD_LR_SCALE,
                    help="learning rate of the fused head relative to the fusion net's; 0 keeps the detector's head "
                    f"(default {FUSION_HEAD_LR_SCALE:g})")

@@ -17,10 +17,11 @@ FUSION_STEPS = 3000
 """Default steps of the fusion net on the frozen detector's cached maps (``--fusion-steps``)."""
 FUSION_WEIGHTING = "sigmoid"
 """Default per-cell agent weighting of the pyramid fusion (``--fusion-weighting``)."""
-FUSION_RESIDUAL = True
-"""Default: collaborators add a correction to the ego's map, so the fused path alone is the
-detector (``--fusion-residual`` / ``--no-fusion-residual``; see :class:`PyramidFusion`)."""
-FUSION_HEAD_LR_SCALE = 0.0
+FUSION_RESIDUAL = False
+"""Default: HEAL's fusion, whose output replaces the ego's map; ``--fusion-residual`` makes the
+collaborators add a correction to it instead (the identity for a lone agent; measured weaker with
+collaborators, ``docs/benchmarks.md``)."""
+FUSION_HEAD_LR_SCALE = 1.0
 """Default learning rate of the fused head relative to the fusion net's (``--fusion-head-lr-scale``);
 0 keeps it the detector's head (HEAL's backward alignment)."""
 VAL_DATA_SEED = 9000

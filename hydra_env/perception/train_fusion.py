@@ -72,7 +72,7 @@ class FusionTrainConfig:
     """PyramidFusion weighting: HEAL's ``sigmoid``, ``logit`` or ``max`` (see :class:`PyramidFusion`)."""
     residual: bool = FUSION_RESIDUAL
     """Collaborators add a correction to the ego's map (with a frozen head, the fused path alone is
-    then the detector exactly); False is HEAL's fusion, which replaces the map."""
+    then the detector exactly); False (default, shipped) is HEAL's fusion, which replaces the map."""
     seed: int = 0
     max_minutes: float | None = None
     """Stop (with a checkpoint) after this much training time; a rerun resumes."""
