@@ -32,7 +32,11 @@ domains, so a config that builds never fails mid-episode on a missing scan.
 AG-PGO holds each LATE agent's pose to its report with a prior of the agent's nominal localisation
 accuracy (its ``PoseNoise`` std, the same figure the pose smoother uses) when
 ``EnvConfig.agpgo_prior`` is on (default): an extension beyond the paper, so that weak or biased
-anchors cannot pull an exact pose away; ``agpgo_prior=False`` runs the paper's AG-PGO.
+anchors cannot pull an exact pose away; ``agpgo_prior=False`` runs the paper's AG-PGO. With
+``EnvConfig.agpgo_intermediate`` (default on, also an extension) the AG_PGO action first aligns
+each INTERMEDIATE agent's own boxes to the ego's detector boxes (same prior) and warps its map with
+the corrected pose; LATE agents are then aligned to stage 1 as in the paper. Both off is the
+paper's operator.
 """
 
 from __future__ import annotations
