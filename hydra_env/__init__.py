@@ -26,6 +26,9 @@ def parallel_env(preset: str = "latent", pose_noise: float = 0.0, seed: int | No
 
     if config is not None and overrides:
         raise ValueError(f"pass either config or EnvConfig overrides, not both; got overrides {sorted(overrides)}")
+    if config is not None and (preset != "latent" or not (isinstance(pose_noise, (int, float)) and pose_noise == 0)):
+        raise ValueError(f"pass either config or preset / pose_noise, not both (a config holds its own churn and "
+                         f"pose noise); got preset={preset!r}, pose_noise={pose_noise!r}")
     cfg = config if config is not None else make_config(preset, pose_noise, **overrides)
     return HydraParallelEnv(cfg, source=source, render_mode=render_mode, seed=seed)
 

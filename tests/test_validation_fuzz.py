@@ -472,3 +472,10 @@ def test_central_router_masks_or_refuses_routes_for_empty_slots() -> None:
     with pytest.raises(ValueError, match="smoothing"):
         CentralRouterEnv(preset="latent", slots=2, dataset=WORLD, smoothing="no")
     strict.reset(seed=np.int64(0))  # a numpy int is an int (Gymnasium's seeding wants a python one)
+
+
+@pytest.mark.parametrize("extra", [{"pose_noise": 0.4}, {"preset": "arch"}])
+def test_a_full_config_refuses_preset_and_pose_noise_it_would_ignore(extra):
+    cfg = make_config("latent", dataset=DatasetConfig(seed=3, num_sequences=1, num_frames=2, domains=("d0", "d1")))
+    with pytest.raises(ValueError, match="either config or preset / pose_noise"):
+        hydra_env.parallel_env(config=cfg, **extra)

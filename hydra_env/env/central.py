@@ -58,8 +58,9 @@ class CentralRouterEnv(gym.Env):
                 raise ValueError(f"CentralRouterEnv: {name} must be a bool; got {flag!r}")
         self.render_mode = render_mode
         self.strict_mask = bool(strict_mask)
-        base = hydra_env.parallel_env(preset, pose_noise=pose_noise, render_mode=render_mode, config=config,
-                                      source=source, **overrides)
+        base = hydra_env.parallel_env(  # a full config holds its own preset (pose_noise still must not be given)
+            "latent" if config is not None else preset, pose_noise=pose_noise, render_mode=render_mode, config=config,
+            source=source, **overrides)
         self.parallel = FixedSlots(base, slots)
         self.slots = slots
         self.smoothing = bool(smoothing)
