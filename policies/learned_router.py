@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +26,7 @@ import numpy as np
 from hydra_env.env.router_features import EGO_FEATURES, SLOT_FEATURES, RouterObservation
 from hydra_env.env.slots import SlotAssigner
 from hydra_env.env.types import Alignment, Route
-from hydra_env.perception.zoo import ZooError, card_sha256, check_state_dict, read_bytes
+from hydra_env.perception.zoo import ZooError, card_sha256, check_state_dict, read_bytes, write_atomic
 from policies.base import EGO
 
 __all__ = ["DEFAULT_CHECKPOINT", "LearnedRouter", "RouterCard", "RouterCheckpointError", "RouterCheckpointMissing",
@@ -110,19 +108,9 @@ def save_checkpoint(policy: Any, card: RouterCard, path: str | Path) -> tuple[Pa
     payload = json.loads(json.dumps({**card.to_json(), "weights_sha256": hashlib.sha256(blob).hexdigest()}))
     payload["sha256"] = card_sha256(payload)
     weights.parent.mkdir(parents=True, exist_ok=True)
-    _write_atomic(weights, blob)
-    _write_atomic(meta, (json.dumps(payload, indent=2) + "\n").encode("utf-8"))
+    write_atomic(weights, blob)
+    write_atomic(meta, (json.dumps(payload, indent=2) + "\n").encode("utf-8"))
     return weights, meta
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a uniquely named temporary file and a rename."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _read(path: Path) -> bytes:

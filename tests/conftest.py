@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
 import subprocess
 import sys
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -15,3 +20,27 @@ def run_in_fresh_process(code: str, hash_seed: str) -> str:
     out = subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, check=True,
                          env={"PYTHONHASHSEED": hash_seed, "PATH": ""})
     return out.stdout.strip()
+
+
+def digest(*items: Any) -> str:
+    """sha256 of nested mappings / lists / arrays / scalars (keys sorted; ``timings_ms`` left out,
+    it is wall-clock): equal digests mean equal env outputs, byte for byte."""
+    h = hashlib.sha256()
+
+    def feed(x: Any) -> None:
+        if isinstance(x, Mapping):
+            for k in sorted(x, key=str):
+                if k != "timings_ms":
+                    h.update(str(k).encode())
+                    feed(x[k])
+        elif isinstance(x, (tuple, list)):
+            for v in x:
+                feed(v)
+        elif isinstance(x, np.ndarray):
+            h.update(str(x.dtype).encode() + x.tobytes())
+        else:
+            h.update(repr(x).encode())
+
+    for item in items:
+        feed(item)
+    return h.hexdigest()

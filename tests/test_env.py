@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
 import warnings
 
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
+
+from conftest import digest
 
 import hydra_env
 from hydra_env.config import PRESETS
@@ -24,27 +25,6 @@ def make(preset: str = "latent", **kwargs):  # noqa: ANN201
 def random_actions(env, obs, rng: np.random.Generator, ego=(0, 0)) -> dict:  # noqa: ANN001
     return {a: np.array(ego) if a == "ego" else int(rng.choice(np.flatnonzero(obs[a]["action_mask"])))
             for a in env.agents}
-
-
-def digest(*items) -> str:  # noqa: ANN002
-    h = hashlib.sha256()
-
-    def feed(x) -> None:  # noqa: ANN001
-        if isinstance(x, dict):
-            for k in sorted(x):
-                h.update(str(k).encode())
-                feed(x[k])
-        elif isinstance(x, (tuple, list)):
-            for v in x:
-                feed(v)
-        elif isinstance(x, np.ndarray):
-            h.update(x.tobytes())
-        else:
-            h.update(repr(x).encode())
-
-    for item in items:
-        feed(item)
-    return h.hexdigest()
 
 
 @pytest.mark.parametrize("preset", PRESETS)

@@ -10,14 +10,13 @@ process (same seed, same thread count).
 
 from __future__ import annotations
 
-import hashlib
 from typing import Any
 
 import numpy as np
 import pytest
 
 import hydra_env
-from conftest import run_in_fresh_process
+from conftest import digest, run_in_fresh_process
 from hydra_env.data import DatasetConfig
 from hydra_env.env.central import CentralRouterEnv
 from hydra_env.env.public import public_infos
@@ -45,29 +44,6 @@ def scribble(tree: Any) -> None:
     elif isinstance(tree, tuple):
         for value in tree:
             scribble(value)
-
-
-def digest(*items: Any) -> str:
-    """sha256 of nested dicts/lists/arrays/scalars; ``timings_ms`` left out (wall-clock)."""
-    h = hashlib.sha256()
-
-    def feed(x: Any) -> None:
-        if isinstance(x, dict):
-            for k in sorted(x, key=str):
-                if k != "timings_ms":
-                    h.update(str(k).encode())
-                    feed(x[k])
-        elif isinstance(x, (tuple, list)):
-            for v in x:
-                feed(v)
-        elif isinstance(x, np.ndarray):
-            h.update(str(x.dtype).encode() + x.tobytes())
-        else:
-            h.update(repr(x).encode())
-
-    for item in items:
-        feed(item)
-    return h.hexdigest()
 
 
 def actions_for(obs: dict[str, Any], agents: list[str], step: int) -> dict[str, Any]:
@@ -188,28 +164,17 @@ def test_render_returns_a_fresh_image() -> None:
 
 
 EPISODE_DIGEST = """
-import hashlib, numpy as np, torch
+import numpy as np, torch
+from conftest import digest
 torch.set_num_threads(1)  # the thread count is part of the determinism contract (near-tied boxes)
 import hydra_env
 from hydra_env.data import DatasetConfig
 world = DatasetConfig(seed=3, num_sequences=1, num_frames=3, domains=("d0", "d1", "d2"))
 env = hydra_env.parallel_env("latent", pose_noise=0.4, dataset=world, max_boxes=16, observe_features=True)
-h = hashlib.sha256()
-def feed(x):
-    if isinstance(x, dict):
-        for k in sorted(x, key=str):
-            if k != "timings_ms":
-                h.update(str(k).encode()); feed(x[k])
-    elif isinstance(x, (list, tuple)):
-        for v in x: feed(v)
-    elif isinstance(x, np.ndarray):
-        h.update(x.tobytes())
-    else:
-        h.update(repr(x).encode())
-feed(env.reset(seed=7))
+outputs = [env.reset(seed=7)]
 for t, ego in enumerate(([2, 1], [1, 0], [0, 1])):
-    feed(env.step({"ego": np.array(ego), "cav_000": 2, "cav_001": 1, "cav_002": (t + 1) % 3}))
-print(h.hexdigest())
+    outputs.append(env.step({"ego": np.array(ego), "cav_000": 2, "cav_001": 1, "cav_002": (t + 1) % 3}))
+print(digest(*outputs))
 """
 
 

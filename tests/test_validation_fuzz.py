@@ -9,7 +9,6 @@ twin's, and after an accepted one both produce identical results.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import re
 import numbers
@@ -20,6 +19,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+
+from conftest import digest
 
 import hydra_env
 from hydra_env.config import AgentSpec, ChurnConfig, PoseNoise, make_config
@@ -206,28 +207,6 @@ def test_a_model_default_domain_missing_from_the_dataset_fails_at_construction()
 # -- actions and reset options on a live env, against a twin ---------------------------------------
 def make_env() -> Any:
     return hydra_env.parallel_env("latent", pose_noise=0.2, dataset=WORLD, max_boxes=8)
-
-
-def digest(*items: Any) -> str:
-    h = hashlib.sha256()
-
-    def feed(x: Any) -> None:
-        if isinstance(x, Mapping):
-            for k in sorted(x, key=str):
-                if k != "timings_ms":
-                    h.update(str(k).encode())
-                    feed(x[k])
-        elif isinstance(x, (tuple, list)):
-            for v in x:
-                feed(v)
-        elif isinstance(x, np.ndarray):
-            h.update(x.tobytes())
-        else:
-            h.update(repr(x).encode())
-
-    for item in items:
-        feed(item)
-    return h.hexdigest()
 
 
 def snapshot(env: Any) -> str:

@@ -20,7 +20,6 @@ written every ``checkpoint_every`` steps and a rerun of the same command continu
 from __future__ import annotations
 
 import json
-import os
 import time
 import warnings
 from collections.abc import Sequence
@@ -29,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 from tqdm.auto import tqdm
 
 from hydra_env.data.synthetic import DatasetConfig
@@ -41,6 +40,7 @@ from hydra_env.perception.fusion_data import (CachedFrame, FusionGroup, cache_fr
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
 from hydra_env.perception.train_config import FUSION_HEAD_LR_SCALE, FUSION_RESIDUAL, TRAIN_DATA_SEED, VAL_DATA_SEED
 from hydra_env.perception.types import Detections
+from hydra_env.perception.zoo import write_atomic
 
 __all__ = ["FusionTrainConfig", "evaluate_groups", "fusion_batch_loss", "fusion_options_of", "train_fusion"]
 
@@ -171,12 +171,8 @@ def _save_checkpoint(run: Path, model: CollaborativeModel, optim: torch.optim.Op
         for key, value in group.items():
             if torch.is_tensor(value):
                 tensors[f"optim.{i}.{key}"] = value.detach().contiguous().reshape(value.shape)
-    tmp = weights.with_suffix(".tmp")
-    save_file(tensors, str(tmp))
-    os.replace(tmp, weights)
-    tmp_json = state_path.with_suffix(".tmp")
-    tmp_json.write_text(json.dumps({"step": step, "elapsed_s": elapsed, "rng": rng.bit_generator.state}))
-    os.replace(tmp_json, state_path)
+    write_atomic(weights, save(tensors))
+    write_atomic(state_path, json.dumps({"step": step, "elapsed_s": elapsed, "rng": rng.bit_generator.state}).encode())
 
 
 def _load_checkpoint(run: Path, model: CollaborativeModel, optim: torch.optim.Optimizer,

@@ -49,7 +49,7 @@ from hydra_env.perception.types import ModelInfo
 
 __all__ = ["CARD_SCHEME", "MODEL_NAME_PATTERN", "ZOO_DIR", "ZOO_ENV_VAR", "ZOO_SPECS", "zoo_root", "ModelCard",
            "ZooError", "ZooSpec", "available", "card", "card_sha256", "check_model_name", "check_state_dict",
-           "load", "load_collaborative", "read_bytes", "read_json_object", "save", "upgrade_card"]
+           "load", "load_collaborative", "read_bytes", "read_json_object", "save", "upgrade_card", "write_atomic"]
 
 ZOO_DIR = Path(__file__).resolve().parent / "weights"
 """Where the shipped weights and cards live (package data)."""
@@ -380,7 +380,7 @@ def _collaborative_meta(model: Any, collaborative: dict[str, Any] | None) -> dic
     return {**(collaborative or {}), "fusion_options": options}
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
+def write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a uniquely named temporary file and a rename."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
@@ -399,7 +399,7 @@ def _signed(payload: dict[str, Any]) -> dict[str, Any]:
 
 
 def _write_card(card_path: Path, payload: dict[str, Any]) -> None:
-    _write_atomic(card_path, json.dumps(payload, indent=1).encode("utf-8"))
+    write_atomic(card_path, json.dumps(payload, indent=1).encode("utf-8"))
 
 
 def save(model: Any, validation_ap: dict[str, Any], training_command: str,
@@ -419,7 +419,7 @@ def save(model: Any, validation_ap: dict[str, Any], training_command: str,
     })
     payload = _signed(payload)
     base.mkdir(parents=True, exist_ok=True)
-    _write_atomic(weights_path, blob)
+    write_atomic(weights_path, blob)
     _write_card(card_path, payload)
     return _parse_card(payload, model.info.name, card_path)
 
