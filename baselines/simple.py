@@ -5,8 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from hydra_env.env.types import Alignment, Route
-from hydra_env.perception.types import ARCHITECTURES
+from hydra_env import ARCHITECTURES, Alignment, Route
 from policies.base import RoutePolicy
 
 __all__ = ["CoAlignPolicy", "IntermediateFusion", "LateFusion", "MetadataRouter", "NoFusion"]

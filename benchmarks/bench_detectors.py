@@ -19,7 +19,7 @@ from hydra_env.data import DatasetConfig, SyntheticDataset
 from hydra_env.perception import zoo
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.grid import base_frame_points
-from hydra_env.runtime import malloc_tuned
+from hydra_env.runtime import tune_allocator
 
 ARCHS = {"pointpillars": "pp-d0-s0", "second": "second-d0-s3", "voxelnet": "voxelnet-d0-s4"}
 
@@ -36,11 +36,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
+    tuned = tune_allocator()  # as the env does; HYDRA_ENV_MALLOC_TUNING=0 leaves it alone
     torch.set_num_threads(args.threads)
     frame = SyntheticDataset(DatasetConfig(seed=9000, num_sequences=1, num_frames=1)).frame(0, 0)
     clouds = [base_frame_points(frame.scan(a, "d0").points, frame.agent_sensor_heights[a])
               for a in range(frame.num_agents)]
-    print(f"{frame.num_agents} scans, {np.mean([len(c) for c in clouds]):.0f} points on average; allocator tuned: {malloc_tuned()}; "
+    print(f"{frame.num_agents} scans, {np.mean([len(c) for c in clouds]):.0f} points on average; allocator tuned: {tuned}; "
           f"median of {args.repeats} runs per scan, {args.threads} threads")
     print(f"{'arch':<13}{'weights':<22}{'params':>9}{'MB':>6}{'encode ms':>11}{'decode ms':>11}{'total ms':>10}")
     for arch in ARCHS:

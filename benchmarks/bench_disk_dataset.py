@@ -7,7 +7,7 @@ Writes one sequence of ``--frames`` frames (domains d0, d1, d2, as the presets s
 folder with :func:`hydra_env.write_dataset`, then plays the same episode (same seed, every
 collaborator routed INTERMEDIATE) ``--repeats`` times from a fresh environment per run: once
 reading the generator (:class:`SyntheticDataset`), once reading the folder (:class:`DiskDataset`),
-alternating so that machine noise hits both alike. Each run starts with an empty perception cache
+alternating so that machine noise hits both alike. Each run starts with an empty message cache
 (cold: every scan is requested from the source), which is where the source's speed shows.
 Prints the median steps/s of each, their ratio and, for the disk run, how many files were read and
 hashed per step. Target (issue 13): the disk source within 1.5x of the generator's steps/s.
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import hydra_env  # noqa: E402
 from hydra_env.data import DatasetConfig, DiskDataset, SyntheticDataset, write_dataset  # noqa: E402
-from hydra_env.data import storage  # noqa: E402
+from hydra_env.data.storage import reader as storage  # noqa: E402
 
 
 def play(env, seed: int) -> float:  # noqa: ANN001
@@ -49,7 +49,7 @@ class FileCounter:
     def __init__(self) -> None:
         self.reads = 0
         self.hashes = 0
-        self._read, self._hash = storage._read_file, storage._sha256
+        self._read, self._hash = storage._read_file, storage.file_sha256
 
         def read(*a, **k):  # noqa: ANN002, ANN003, ANN202
             self.reads += 1
@@ -60,7 +60,7 @@ class FileCounter:
             return self._hash(*a, **k)
 
         if hasattr(storage, "_read_file"):
-            storage._read_file, storage._sha256 = read, sha
+            storage._read_file, storage.file_sha256 = read, sha
 
 
 def main() -> None:

@@ -34,6 +34,7 @@ from hydra_env.perception.grid import base_frame_points  # noqa: E402
 from hydra_env.perception.second import SecondEncoder  # noqa: E402
 from hydra_env.perception.sparse import SparseTensor, voxelize  # noqa: E402
 from hydra_env.perception.voxelnet import VoxelNetEncoder  # noqa: E402
+from hydra_env.runtime import tune_allocator  # noqa: E402
 
 BUDGET_MS = 22.0
 
@@ -157,6 +158,7 @@ def main() -> None:
     parser.add_argument("--train", action="store_true", help="also time a training step on a batch of 4")
     parser.add_argument("--layers", action="store_true", help="also time each sparse conv layer")
     args = parser.parse_args()
+    tune_allocator()  # as the env does
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     scans = real_scans(args.frames)

@@ -35,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from hydra_env.perception.fusion import PyramidFusion  # noqa: E402
 from hydra_env.perception.grid import BEVGrid  # noqa: E402
 from hydra_env.perception.warp import warp_mask, warp_to_ego  # noqa: E402
+from hydra_env.runtime import tune_allocator  # noqa: E402
 
 GRID = BEVGrid(cell=0.8)
 CHANNELS = 64
@@ -115,6 +116,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=50, help="timed calls per measurement")
     parser.add_argument("--json", action="store_true", help="print results as JSON")
     args = parser.parse_args()
+    tune_allocator()  # as the env does
     results = [run(t, args.repeats) for t in args.threads]
     if args.json:
         print(json.dumps(results, indent=2))

@@ -4,7 +4,7 @@ Run: ``python benchmarks/soak_churn.py --steps 10000 --cache-mb 1024 --out soak.
 with hydra-env installed (or from the repo root).
 
 Plays episodes back to back with random actions (every route, alignment and smoothing choice) and
-every ``--every`` steps records the process's RSS, what the perception cache accounts for, glibc's
+every ``--every`` steps records the process's RSS, what the message cache accounts for, glibc's
 heap in use / free, and steps/s. Each step checks that no agent id comes back within its episode
 (ids are fresh per episode). At the end it prints a JSON summary: RSS at steps 100 / 1000 / 2500 /
 5000 / 7500 / 10000 (those reached), its maximum, the least-squares slope of RSS over the last half
@@ -106,11 +106,11 @@ def soak(steps: int, cache_mb: float, every: int = 50, seed: int = 0, pose_noise
 def sample(env, step: int, episodes: int, steps_per_s: float, elapsed: float) -> dict:  # noqa: ANN001
     """One row of the curve (``FIELDS``)."""
     heap = heap_stats() or {"in_use": 0, "free": 0, "top": 0}
-    stats = env.perception.cache.stats
+    stats = env.messages.cache.stats
     return {"step": step, "rss_mb": round(rss_mb(), 1), "cache_mb_accounted": round(stats.nbytes / 2**20, 1),
             "cache_entries": stats.entries, "heap_in_use_mb": round(heap["in_use"] / 2**20, 1),
             "heap_free_mb": round(heap["free"] / 2**20, 1), "heap_top_mb": round(heap["top"] / 2**20, 1),
-            "heap_trims": env.perception.heap_trimmer.trims, "steps_per_s": round(steps_per_s, 3),
+            "heap_trims": env.messages.heap_trimmer.trims, "steps_per_s": round(steps_per_s, 3),
             "episodes": episodes, "elapsed_s": round(elapsed, 1)}
 
 

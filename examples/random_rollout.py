@@ -13,6 +13,7 @@ import argparse
 from collections.abc import Sequence
 
 import hydra_env
+from hydra_env import EGO
 from hydra_env.data import DatasetConfig
 
 
@@ -33,10 +34,10 @@ def main(argv: Sequence[str] | None = None) -> float:
     while env.agents:
         actions = {a: env.action_space(a).sample(mask=obs[a]["action_mask"]) for a in env.agents}
         obs, rewards, terminations, truncations, infos = env.step(actions)
-        total += rewards["ego"]
+        total += rewards[EGO]
         steps += 1
-        print(f"step {steps:3d}  AP@0.5 {rewards['ego']:.3f}  routes {infos['ego']['routes']}  "
-              f"alignment {infos['ego']['alignment']}")
+        print(f"step {steps:3d}  AP@0.5 {rewards[EGO]:.3f}  routes {infos[EGO]['routes']}  "
+              f"alignment {infos[EGO]['alignment']}")
     env.close()
     mean = total / max(steps, 1)
     print(f"mean per-step reward of the random policy: {mean:.3f}")

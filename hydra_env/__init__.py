@@ -2,16 +2,64 @@
 
 Layout and conventions: see DESIGN.md. Boxes are ``(N, 7)`` arrays ``x, y, z, l, w, h, yaw``
 (z at the box centre, yaw CCW from +x); labels ``0 vehicle, 1 pedestrian, 2 truck``.
+
+The vocabulary a fusion policy needs is re-exported here (``from hydra_env import EGO, Route, ...``):
+``EGO`` (the ego's agent id), ``Route`` and ``Alignment`` (the actions), ``CLASS_NAMES`` and
+``ARCHITECTURES`` (label and ``architecture`` indices), ``pack_detections`` / ``unpack_detections``
+/ ``unpack_boxes`` (the padded box arrays of observations) and ``public_infos`` (infos without the
+privileged truth).
 """
 
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from hydra_env.config import EnvConfig
+    from hydra_env.data.frame import FrameSource
+    from hydra_env.env.parallel_env import HydraParallelEnv
+
 __version__ = "0.1.0"
+
+__all__ = ["ARCHITECTURES", "CLASS_NAMES", "EGO", "Alignment", "Route", "pack_detections", "parallel_env",
+           "public_infos", "unpack_boxes", "unpack_detections"]
 
 CLASS_NAMES: tuple[str, ...] = ("vehicle", "pedestrian", "truck")
 """Detection classes in label order (V2X-Real super-classes)."""
 
+_LAZY_EXPORTS: dict[str, str] = {
+    "ARCHITECTURES": "hydra_env.perception.types",
+    "EGO": "hydra_env.env.types",
+    "Alignment": "hydra_env.env.types",
+    "Route": "hydra_env.env.types",
+    "pack_detections": "hydra_env.env.spaces",
+    "unpack_boxes": "hydra_env.env.spaces",
+    "unpack_detections": "hydra_env.env.spaces",
+    "public_infos": "hydra_env.env.public",
+}
+"""Re-exported name -> its defining module, imported on first access: those modules import torch,
+which ``import hydra_env`` must not (the CLI's ``--help`` and the policy registry stay instant)."""
+
+
+def __getattr__(name: str) -> Any:
+    """A name of :data:`_LAZY_EXPORTS`, imported from its module on first access (PEP 562)."""
+    module = _LAZY_EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    """The module's names, the lazily imported ones included (for ``dir()`` and completion)."""
+    return sorted({*globals(), *_LAZY_EXPORTS})
+
 
 def parallel_env(preset: str = "latent", pose_noise: float = 0.0, seed: int | None = None,
-                 render_mode: str | None = None, config=None, source=None, **overrides):  # noqa: ANN001, ANN201
+                 render_mode: str | None = None, config: EnvConfig | None = None, source: FrameSource | None = None,
+                 **overrides: Any) -> HydraParallelEnv:
     """The benchmark as a PettingZoo ``ParallelEnv``.
 
     ``preset`` is ``latent`` (E_P + H_P + X_P + X_P), ``arch`` (E_P + H_P + X_S + X_V) or ``churn``

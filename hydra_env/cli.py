@@ -1,4 +1,4 @@
-"""The ``hydra-env`` command: dataset generation and frame rendering (later: training, benchmarks).
+"""The ``hydra-env`` command: datasets and frames, detector training and the zoo, the benchmark.
 
 Each subcommand lives in a small ``_cmd_*`` function; heavy imports happen inside them so that
 ``hydra-env --help`` stays instant.
@@ -10,6 +10,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+
+from hydra_env.runtime import tune_allocator
 
 
 def _positive_int(text: str) -> int:
@@ -56,11 +58,12 @@ def _cmd_make_dataset(args: argparse.Namespace) -> int:
 
 
 def _cmd_show_frame(args: argparse.Namespace) -> int:
+    from hydra_env.data import DiskDataset
     from hydra_env.data.render import render_frame
     from hydra_env.data.synthetic import DatasetConfig, SyntheticDataset
 
     if args.data is not None:
-        dataset = SyntheticDataset.from_disk(args.data)
+        dataset = DiskDataset(args.data)
     else:
         dataset = SyntheticDataset(
             DatasetConfig(seed=args.seed, num_sequences=args.sequence + 1, num_frames=args.frame + 1,
@@ -74,7 +77,7 @@ def _cmd_show_frame(args: argparse.Namespace) -> int:
 
 
 def _train_config(args: argparse.Namespace, arch: str, domain: str, seed: int, name: str = ""):  # noqa: ANN202
-    from hydra_env.perception.train_config import TrainConfig
+    from hydra_env.perception.training.config import TrainConfig
 
     return TrainConfig(arch=arch, domain=domain, seed=seed, steps=args.steps, batch_size=args.batch_size,
                        train_sequences=args.train_sequences, out_dir=str(args.out_dir), name=name)
@@ -82,7 +85,7 @@ def _train_config(args: argparse.Namespace, arch: str, domain: str, seed: int, n
 
 def _train_and_save(config, args: argparse.Namespace, command: str) -> None:  # noqa: ANN001
     from hydra_env.perception import zoo
-    from hydra_env.perception.train import train_detector
+    from hydra_env.perception.training.train_detector import train_detector
 
     model, table, run = train_detector(config, resume=not args.no_resume, progress=not args.quiet)
     print(f"{config.run_name}: validation (held-out split)\n{table}")
@@ -123,9 +126,10 @@ def _detector_commands(chain: str) -> tuple[str, list[str]]:
 def _train_joint(args: argparse.Namespace, name: str, previous: str) -> str:
     """Joint fine-tuning of the detector with a fusion net; saves the new detector; returns its command."""
     from hydra_env.perception import zoo
-    from hydra_env.perception.collaborative import CollabTrainConfig, train_collaborative
-    from hydra_env.perception.samples import collect_samples
-    from hydra_env.perception.train import TrainConfig, evaluate_detector
+    from hydra_env.perception.training.train_collaborative import CollabTrainConfig, train_collaborative
+    from hydra_env.perception.training.samples import collect_samples
+    from hydra_env.perception.training.config import TrainConfig
+    from hydra_env.perception.training.evaluate import evaluate_detector
 
     cfg = CollabTrainConfig(base=name, domain=args.domain, steps=args.collab_steps, seed=args.seed,
                             out_dir=str(args.out_dir))
@@ -144,7 +148,7 @@ def _train_joint(args: argparse.Namespace, name: str, previous: str) -> str:
 def _train_fusion_stage(args: argparse.Namespace, name: str, detector_command: str) -> str:
     """Fusion net + fused head on the frozen zoo detector ``name`` (skipped with --fusion-steps 0)."""
     from hydra_env.perception import zoo
-    from hydra_env.perception.train_fusion import FusionTrainConfig, train_fusion
+    from hydra_env.perception.training.train_fusion import FusionTrainConfig, train_fusion
 
     if args.fusion_steps == 0:
         return ""
@@ -179,7 +183,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_zoo(args: argparse.Namespace) -> int:
-    from hydra_env.perception.train_config import TrainConfig
+    from hydra_env.perception.training.config import TrainConfig
     from hydra_env.perception.zoo import ZOO_SPECS
 
     names = args.only or list(ZOO_SPECS)
@@ -321,7 +325,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_eval_zoo(args: argparse.Namespace) -> int:
     from hydra_env.perception import zoo
-    from hydra_env.perception.evaluate import fusion_gain, local_decoding_ap
+    from hydra_env.perception.training.evaluate import fusion_gain, local_decoding_ap
 
     ego = zoo.load_collaborative(args.ego, args.zoo_dir)
     senders = args.senders or [n for n in zoo.available(args.zoo_dir)]
@@ -363,7 +367,7 @@ def _cmd_zoo(args: argparse.Namespace) -> int:
 
 
 def _add_training_options(p: argparse.ArgumentParser, per_model_steps: bool = False) -> None:
-    from hydra_env.perception.train_config import TrainConfig
+    from hydra_env.perception.training.config import TrainConfig
 
     d = TrainConfig()
     if per_model_steps:
@@ -381,8 +385,8 @@ def _add_training_options(p: argparse.ArgumentParser, per_model_steps: bool = Fa
 
 
 def _add_collab_steps(p: argparse.ArgumentParser) -> None:
-    from hydra_env.perception.train_config import (COLLAB_STEPS, FUSION_HEAD_LR_SCALE, FUSION_RESIDUAL, FUSION_STEPS,
-                                                   FUSION_WEIGHTING)
+    from hydra_env.perception.training.config import (COLLAB_STEPS, FUSION_HEAD_LR_SCALE, FUSION_RESIDUAL,
+                                                      FUSION_STEPS, FUSION_WEIGHTING)
 
     p.add_argument("--collab-steps", type=_non_negative_int, default=COLLAB_STEPS,
                    help=f"steps of the joint training of detector and fusion net; 0 keeps the zoo detector "
@@ -528,6 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``hydra-env`` console script; returns the exit status."""
+    tune_allocator()  # the detectors' speed-up (hydra_env/runtime.py)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -17,7 +17,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from hydra_env.checks import is_finite_real, is_int, is_real
+from hydra_env.checks import check_field, is_finite_real, is_int, is_real
 from hydra_env.data.synthetic import DatasetConfig
 
 __all__ = ["AgentSpec", "ChurnConfig", "EnvConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
@@ -25,9 +25,6 @@ __all__ = ["AgentSpec", "ChurnConfig", "EnvConfig", "MAX_AGENTS", "MAX_ARRIVAL_R
 
 _ZOO_NAME = r"(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9._-]{0,127}"
 """A zoo model name: ``hydra_env.perception.zoo.MODEL_NAME_PATTERN`` (kept torch-free here)."""
-
-KINDS: tuple[str, ...] = ("E_P", "H_P", "X_P", "X_S", "X_V")
-"""Agent kinds in the paper's notation (see DESIGN.md)."""
 
 MAX_POS_STD = 100.0
 """Largest ``PoseNoise.pos_std`` (metres): beyond the default 70 m comm range a reported position
@@ -47,21 +44,15 @@ MAX_BOXES = 10_000
 """Largest ``EnvConfig.max_boxes`` (every observation pads two ``(max_boxes, 8)`` arrays per agent)."""
 
 
-def _check(cond: bool, cls: str, name: str, value: Any, must: str) -> None:
-    """``ValueError`` naming ``cls.name`` and ``value`` unless ``cond`` (types and values alike:
-    one exception type for every invalid config)."""
-    if not cond:
-        raise ValueError(f"{cls}.{name} must be {must}; got {value!r}")
-
-
 def _finite_nonneg(cls: str, name: str, value: Any, top: float = math.inf) -> None:
     """``value`` is a real number (not a bool or str) in ``[0, top]``."""
     ok = is_finite_real(value) and 0 <= value <= top
-    _check(ok, cls, name, value, "a finite number >= 0" if math.isinf(top) else f"a number in [0, {top:g}]")
+    check_field(ok, cls, name, value, "a finite number >= 0" if math.isinf(top) else f"a number in [0, {top:g}]")
 
 
 def _bool(cls: str, name: str, value: Any) -> None:
-    _check(isinstance(value, bool), cls, name, value, "a bool (True or False)")
+    """``value`` is a bool (``1`` is not ``True``: a flag set by mistake from a count is reported)."""
+    check_field(isinstance(value, bool), cls, name, value, "a bool (True or False)")
 
 
 @dataclass(frozen=True)
@@ -84,11 +75,11 @@ class PoseNoise:
     def __post_init__(self) -> None:
         _finite_nonneg("PoseNoise", "pos_std", self.pos_std, MAX_POS_STD)
         _finite_nonneg("PoseNoise", "rot_std", self.rot_std, MAX_ROT_STD)
-        _check(isinstance(self.distribution, str) and self.distribution in ("gaussian", "laplace"), "PoseNoise",
-               "distribution", self.distribution, "'gaussian' or 'laplace'")
-        _check(isinstance(self.model, str) and self.model in ("iid", "bias", "ar1"), "PoseNoise", "model", self.model,
-               "'iid', 'bias' or 'ar1'")
-        _check(is_real(self.rho) and 0.0 <= self.rho < 1.0, "PoseNoise", "rho", self.rho, "a number in [0, 1)")
+        check_field(isinstance(self.distribution, str) and self.distribution in ("gaussian", "laplace"), "PoseNoise",
+                    "distribution", self.distribution, "'gaussian' or 'laplace'")
+        check_field(isinstance(self.model, str) and self.model in ("iid", "bias", "ar1"), "PoseNoise", "model",
+                    self.model, "'iid', 'bias' or 'ar1'")
+        check_field(is_real(self.rho) and 0.0 <= self.rho < 1.0, "PoseNoise", "rho", self.rho, "a number in [0, 1)")
 
     @classmethod
     def sigma(cls, s: float, **kwargs: Any) -> PoseNoise:
@@ -114,16 +105,18 @@ class AgentSpec:
     weight: float = 1.0
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.model, str) and re.fullmatch(_ZOO_NAME, self.model) is not None, "AgentSpec", "model",
-               self.model, "a zoo model name (letters, digits, '.', '_', '-'; no path separators or '..')")
+        is_zoo_name = isinstance(self.model, str) and re.fullmatch(_ZOO_NAME, self.model) is not None
+        check_field(is_zoo_name, "AgentSpec", "model", self.model,
+                    "a zoo model name (letters, digits, '.', '_', '-'; no path separators or '..')")
         if self.domain is not None:
             from hydra_env.world.domains import DOMAINS
 
-            _check(isinstance(self.domain, str) and self.domain in DOMAINS, "AgentSpec", "domain", self.domain, f"one of {sorted(DOMAINS)}")
-        _check(self.pose_noise is None or isinstance(self.pose_noise, PoseNoise), "AgentSpec", "pose_noise",
-               self.pose_noise, "a PoseNoise or None")
-        _check(is_finite_real(self.weight) and self.weight > 0, "AgentSpec", "weight", self.weight,
-               "a finite number > 0")
+            check_field(isinstance(self.domain, str) and self.domain in DOMAINS, "AgentSpec", "domain", self.domain,
+                        f"one of {sorted(DOMAINS)}")
+        check_field(self.pose_noise is None or isinstance(self.pose_noise, PoseNoise), "AgentSpec", "pose_noise",
+                    self.pose_noise, "a PoseNoise or None")
+        check_field(is_finite_real(self.weight) and self.weight > 0, "AgentSpec", "weight", self.weight,
+                    "a finite number > 0")
 
 
 @dataclass(frozen=True)
@@ -148,18 +141,19 @@ class ChurnConfig:
     def __post_init__(self) -> None:
         for name in ("initial", "mix"):
             value = getattr(self, name)
-            _check(isinstance(value, tuple) and all(isinstance(a, AgentSpec) for a in value), "ChurnConfig", name,
-                   value, "a tuple of AgentSpec")
+            check_field(isinstance(value, tuple) and all(isinstance(a, AgentSpec) for a in value), "ChurnConfig", name,
+                        value, "a tuple of AgentSpec")
         _finite_nonneg("ChurnConfig", "arrival_rate", self.arrival_rate, MAX_ARRIVAL_RATE)
-        _check(self.arrival_rate == 0 or bool(self.mix), "ChurnConfig", "mix", self.mix,
-               "non-empty when arrival_rate > 0")
+        check_field(self.arrival_rate == 0 or bool(self.mix), "ChurnConfig", "mix", self.mix,
+                    "non-empty when arrival_rate > 0")
         if self.mean_lifetime is not None:
-            _check(is_finite_real(self.mean_lifetime) and self.mean_lifetime > 0, "ChurnConfig", "mean_lifetime",
-                   self.mean_lifetime, "a finite number > 0 or None")
+            check_field(is_finite_real(self.mean_lifetime) and self.mean_lifetime > 0, "ChurnConfig", "mean_lifetime",
+                        self.mean_lifetime, "a finite number > 0 or None")
         _bool("ChurnConfig", "leave_out_of_range", self.leave_out_of_range)
-        _check(isinstance(self.pose_noise, PoseNoise), "ChurnConfig", "pose_noise", self.pose_noise, "a PoseNoise")
+        check_field(isinstance(self.pose_noise, PoseNoise), "ChurnConfig", "pose_noise", self.pose_noise, "a PoseNoise")
 
     def noise_of(self, spec: AgentSpec) -> PoseNoise:
+        """The pose noise of agents of ``spec``: its own, else this config's default."""
         return spec.pose_noise if spec.pose_noise is not None else self.pose_noise
 
 
@@ -183,7 +177,7 @@ class EnvConfig:
     ``"wbf"`` (weighted box fusion); see :mod:`hydra_env.collab.merge`. ``max_agents`` sizes the pool of
     fresh collaborator ids of one episode, ``max_boxes`` the padded box arrays of observations;
     ``observe_features`` adds each message's feature map (adapted to the ego's grid).
-    ``cache_entries`` and ``cache_mb`` bound the perception cache (about 20 MB per frame of the
+    ``cache_entries`` and ``cache_mb`` bound the message cache (about 20 MB per frame of the
     ``latent`` preset, mostly feature maps); ``zoo_dir`` overrides the model zoo folder.
     ``agpgo_prior`` (default on; an extension beyond the paper) gives AG-PGO a prior on each LATE
     agent's reported pose with the agent's nominal accuracy (its ``PoseNoise`` std, floored), so that
@@ -232,43 +226,43 @@ class EnvConfig:
     def _check_parts(self) -> None:
         """Nested configs and names (types first: later checks read their fields)."""
         c = "EnvConfig"
-        _check(isinstance(self.dataset, DatasetConfig), c, "dataset", self.dataset, "a DatasetConfig")
-        _check(isinstance(self.churn, ChurnConfig), c, "churn", self.churn, "a ChurnConfig")
-        _check(isinstance(self.ego_model, str) and re.fullmatch(_ZOO_NAME, self.ego_model) is not None, c,
-               "ego_model", self.ego_model, "a zoo model name")
-        _check(self.zoo_dir is None or isinstance(self.zoo_dir, (str, os.PathLike)), c, "zoo_dir", self.zoo_dir,
-               "a folder path (str or PathLike) or None")
+        check_field(isinstance(self.dataset, DatasetConfig), c, "dataset", self.dataset, "a DatasetConfig")
+        check_field(isinstance(self.churn, ChurnConfig), c, "churn", self.churn, "a ChurnConfig")
+        check_field(isinstance(self.ego_model, str) and re.fullmatch(_ZOO_NAME, self.ego_model) is not None, c,
+                    "ego_model", self.ego_model, "a zoo model name")
+        check_field(self.zoo_dir is None or isinstance(self.zoo_dir, (str, os.PathLike)), c, "zoo_dir", self.zoo_dir,
+                    "a folder path (str or PathLike) or None")
         from hydra_env.collab.merge import MERGE_OPERATORS
 
-        _check(isinstance(self.stage2_merge, str) and self.stage2_merge in MERGE_OPERATORS, c, "stage2_merge",
-               self.stage2_merge, f"one of {list(MERGE_OPERATORS)}")
+        check_field(isinstance(self.stage2_merge, str) and self.stage2_merge in MERGE_OPERATORS, c, "stage2_merge",
+                    self.stage2_merge, f"one of {list(MERGE_OPERATORS)}")
 
     def _check_episode(self) -> None:
         """Episode length and sequence choice against the dataset's sizes."""
         c, ds = "EnvConfig", self.dataset
         if self.episode_length is not None:
-            _check(is_int(self.episode_length) and 1 <= self.episode_length <= ds.num_frames, c, "episode_length",
-                   self.episode_length, f"an int in [1, {ds.num_frames}] or None")
+            check_field(is_int(self.episode_length) and 1 <= self.episode_length <= ds.num_frames, c, "episode_length",
+                        self.episode_length, f"an int in [1, {ds.num_frames}] or None")
         if self.sequences is not None:
             ok = (isinstance(self.sequences, tuple) and len(self.sequences) > 0
                   and all(is_int(s) and 0 <= s < ds.num_sequences for s in self.sequences))
-            _check(ok, c, "sequences", self.sequences,
-                   f"a non-empty tuple of sequence indices in [0, {ds.num_sequences}) or None")
+            check_field(ok, c, "sequences", self.sequences,
+                        f"a non-empty tuple of sequence indices in [0, {ds.num_sequences}) or None")
 
     def _check_numbers(self) -> None:
         """Ranges, IoUs, thresholds and the cache's megabytes: real numbers (no bools, no strings)."""
         c = "EnvConfig"
         for name in ("eval_range", "comm_range"):
             v = getattr(self, name)
-            _check(is_finite_real(v) and v > 0, c, name, v, "a finite number > 0")
+            check_field(is_finite_real(v) and v > 0, c, name, v, "a finite number > 0")
         for name in ("reward_iou", "nms_iou"):
             v = getattr(self, name)
-            _check(is_real(v) and 0 < v < 1, c, name, v, "a number in (0, 1)")
+            check_field(is_real(v) and 0 < v < 1, c, name, v, "a number in (0, 1)")
         for name in ("score_threshold", "late_score_threshold"):
             v = getattr(self, name)
-            _check(is_real(v) and 0 <= v < 1, c, name, v, "a number in [0, 1)")
-        _check(is_finite_real(self.cache_mb) and self.cache_mb >= 0, c, "cache_mb", self.cache_mb,
-               "a finite number >= 0")
+            check_field(is_real(v) and 0 <= v < 1, c, name, v, "a number in [0, 1)")
+        check_field(is_finite_real(self.cache_mb) and self.cache_mb >= 0, c, "cache_mb", self.cache_mb,
+                    "a finite number >= 0")
 
     def _check_sizes(self) -> None:
         """Counts: ints (no bools), bounded where the env allocates by them."""
@@ -277,7 +271,7 @@ class EnvConfig:
                               ("cache_entries", 0, None)):
             v = getattr(self, name)
             ok = is_int(v) and v >= lo and (top is None or v <= top)
-            _check(ok, c, name, v, f"an int >= {lo}" if top is None else f"an int in [{lo}, {top}]")
+            check_field(ok, c, name, v, f"an int >= {lo}" if top is None else f"an int in [{lo}, {top}]")
 
     def _check_flags(self) -> None:
         for name in ("observe_features", "agpgo_prior", "agpgo_intermediate"):
@@ -288,12 +282,13 @@ class EnvConfig:
         default domain is checked by the env, which reads the zoo cards)."""
         c = "EnvConfig"
         n = len(self.churn.initial)
-        _check(self.max_agents >= n, c, "max_agents", self.max_agents,
-               f">= len(churn.initial) = {n} (each initial agent takes a fresh id; fewer would silently keep "
-               f"{n - self.max_agents} of them out)")
+        check_field(self.max_agents >= n, c, "max_agents", self.max_agents,
+                    f">= len(churn.initial) = {n} (each initial agent takes a fresh id; fewer would silently keep "
+                    f"{n - self.max_agents} of them out)")
         domains = {s.domain for s in (*self.churn.initial, *self.churn.mix) if s.domain is not None}
         missing = sorted(domains - set(self.dataset.domains))
-        _check(not missing, c, "dataset.domains", self.dataset.domains, f"a superset of the agents' domains {missing}")
+        check_field(not missing, c, "dataset.domains", self.dataset.domains,
+                    f"a superset of the agents' domains {missing}")
 
     @property
     def frames_per_episode(self) -> int:

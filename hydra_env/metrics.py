@@ -55,7 +55,7 @@ from numpy.typing import ArrayLike, NDArray
 from hydra_env import CLASS_NAMES
 
 __all__ = [
-    "DEFAULT_IOU_THRESHOLDS",
+    "EVAL_IOUS",
     "IoUFn",
     "APTable",
     "DetectionAccumulator",
@@ -72,8 +72,8 @@ __all__ = [
     "voc_ap_batch",
 ]
 
-DEFAULT_IOU_THRESHOLDS: tuple[float, ...] = (0.3, 0.5, 0.7)
-"""IoU thresholds of the paper's tables (AP@0.3, AP@0.5, AP@0.7)."""
+EVAL_IOUS: tuple[float, ...] = (0.3, 0.5, 0.7)
+"""IoU thresholds of the paper's tables (AP@0.3, AP@0.5, AP@0.7): the one definition."""
 
 IoUFn = Callable[[NDArray[np.float64], NDArray[np.float64]], ArrayLike]
 """``iou_fn(a, b)``: boxes ``(N, 7)`` and ``(M, 7)`` -> IoU matrix ``(N, M)`` in [0, 1]."""
@@ -435,7 +435,7 @@ class DetectionAccumulator:
     def __init__(
         self,
         classes: Sequence[str] = CLASS_NAMES,
-        iou_thresholds: Sequence[float] = DEFAULT_IOU_THRESHOLDS,
+        iou_thresholds: Sequence[float] = EVAL_IOUS,
         iou_fn: IoUFn | None = None,
     ) -> None:
         self._classes = _validate_classes(classes)

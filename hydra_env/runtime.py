@@ -8,13 +8,17 @@ trimming at 512 MB the detectors' encode + decode runs 1.2-1.7x faster and indiv
 to 10x (``benchmarks/bench_detectors.py``; see docs/benchmarks.md). The cost is a resident set
 that stays at its peak. Set ``HYDRA_ENV_MALLOC_TUNING=0`` to leave the allocator alone.
 
-Long-lived large buffers must not live in that heap: the perception cache's feature maps and point
+The tuning changes the whole host process, so no import does it: :func:`tune_allocator` is an
+explicit call, made by ``HydraParallelEnv.__init__``, the ``hydra-env`` CLI and the bench runner's
+workers for themselves (a script that runs detectors without an env calls it first).
+
+Long-lived large buffers must not live in that heap: the message cache's feature maps and point
 clouds (0.3-8 MB each, evicted in LRU order) were carved out of it between transient buffers, and
 every eviction left a hole the heap could neither reuse whole nor return. A churn soak's heap grew
 to 1.77 GB for 1.17 GB in use (RSS 2.0 GB at step 600 with ``cache_mb=1024``, growing; the same with
 glibc's defaults, whose dynamic mmap threshold climbs to 32 MB as well). :func:`anonymous_buffer`
 gives such values their own memory map, unmapped when the last reference goes, so the heap only
-holds the per-step working set (``hydra_env.env.perception``; figures in docs/benchmarks.md).
+holds the per-step working set (``hydra_env.env.messages``; figures in docs/benchmarks.md).
 
 That working set still fragments: torch allocates with ``posix_memalign(64)``, for which glibc
 2.36 asks ``size + 64 + 32`` bytes, so the hole a freed buffer leaves does not fit the next buffer
@@ -36,8 +40,8 @@ import os
 import sys
 import time
 
-__all__ = ["HEAP_SLACK", "HEAP_TRIM_INTERVAL_S", "HeapTrimmer", "anonymous_buffer", "heap_stats", "malloc_tuned",
-           "rss_bytes", "trim_heap", "tune_malloc"]
+__all__ = ["HEAP_SLACK", "HEAP_TRIM_INTERVAL_S", "HeapTrimmer", "allocator_tuned", "anonymous_buffer", "heap_stats",
+           "rss_bytes", "trim_heap", "tune_allocator"]
 
 _M_TRIM_THRESHOLD = -1  # glibc <malloc.h>
 _M_MMAP_THRESHOLD = -3
@@ -53,11 +57,11 @@ HEAP_TRIM_INTERVAL_S = 5.0
 _tuned: bool | None = None
 
 
-def tune_malloc(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD) -> bool:
-    """Pin glibc's mmap and trim thresholds (once per process); True if the allocator was tuned.
+def tune_allocator(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD) -> bool:
+    """Pin glibc's mmap and trim thresholds for this process (module docstring); True if tuned.
 
-    A no-op returning False off Linux/glibc, when ``HYDRA_ENV_MALLOC_TUNING=0``, or when glibc
-    rejects a value.
+    Idempotent: only the first call acts, later calls return its result. A no-op returning False
+    off Linux/glibc, when ``HYDRA_ENV_MALLOC_TUNING=0``, or when glibc rejects a value.
     """
     global _tuned
     if _tuned is not None:
@@ -79,8 +83,8 @@ def tune_malloc(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM
     return _tuned
 
 
-def malloc_tuned() -> bool:
-    """Whether :func:`tune_malloc` has tuned this process's allocator."""
+def allocator_tuned() -> bool:
+    """Whether :func:`tune_allocator` has tuned this process's allocator."""
     return bool(_tuned)
 
 

@@ -13,12 +13,9 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from hydra_env.env.public import public_infos
-from hydra_env.env.types import Alignment, Route
+from hydra_env import EGO, Alignment, Route, public_infos
 
 __all__ = ["EGO", "FusionPolicy", "RoutePolicy", "public_infos"]
-
-EGO = "ego"
 
 
 @runtime_checkable

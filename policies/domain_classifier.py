@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from hydra_env.geometry.iou import bev_iou
+from hydra_env.geometry import bev_iou
 
 __all__ = ["SoftAPResult", "soft_ap", "match_quality"]
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from hydra_env.env.types import Alignment, Route
+from hydra_env import Alignment, Route, unpack_boxes
 from policies.base import RoutePolicy
 from policies.domain_classifier import soft_ap
 
@@ -24,11 +24,9 @@ __all__ = ["HyDRA", "domain_score"]
 
 def domain_score(observation: Mapping[str, Any], sigma: float = 0.1) -> float:
     """S_domain of one collaborator observation (masked, padded box arrays as the env packs them)."""
-    pred_mask = np.asarray(observation["local_detections_mask"], dtype=bool)
-    gt_mask = np.asarray(observation["detections_mask"], dtype=bool)
-    pred = np.asarray(observation["local_detections"], dtype=np.float64)[pred_mask]
-    gt = np.asarray(observation["detections"], dtype=np.float64)[gt_mask]
-    return soft_ap(pred[:, :7], pred[:, 7], gt[:, :7], gt[:, 7], sigma).score
+    pred_boxes, pred_scores = unpack_boxes("local_detections", observation)
+    own_boxes, own_scores = unpack_boxes("detections", observation)
+    return soft_ap(pred_boxes, pred_scores, own_boxes, own_scores, sigma).score
 
 
 class HyDRA(RoutePolicy):

@@ -23,11 +23,10 @@ from typing import Any
 
 import numpy as np
 
+from hydra_env import EGO, Alignment, Route
 from hydra_env.env.router_features import EGO_FEATURES, SLOT_FEATURES, RouterObservation
 from hydra_env.env.slots import SlotAssigner
-from hydra_env.env.types import Alignment, Route
 from hydra_env.perception.zoo import ZooError, card_sha256, check_state_dict, read_bytes, write_atomic
-from policies.base import EGO
 
 __all__ = ["DEFAULT_CHECKPOINT", "LearnedRouter", "RouterCard", "RouterCheckpointError", "RouterCheckpointMissing",
            "build_policy", "load_checkpoint", "save_checkpoint"]
@@ -67,7 +66,8 @@ def build_policy(slots: int, net_arch: tuple[int, ...]) -> Any:
     from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 
     view = RouterObservation(slots, 1, 1.0)
-    return MultiInputActorCriticPolicy(view.space(), spaces.MultiDiscrete(np.full(slots + 1, 3)),
+    routes_and_alignment = np.r_[np.full(slots, len(Route)), len(Alignment)]
+    return MultiInputActorCriticPolicy(view.space(), spaces.MultiDiscrete(routes_and_alignment),
                                        lambda _: 0.0, net_arch=list(net_arch), activation_fn=torch.nn.Tanh)
 
 

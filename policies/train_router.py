@@ -60,7 +60,7 @@ class TrainRouterArgs:
     net_arch: tuple[int, ...] = (64, 64)
     seed: int = 0
     threads: int = 1  # torch threads per env process
-    cache_mb: float = 3000.0  # perception cache per env (frames repeat across episodes)
+    cache_mb: float = 3000.0  # message cache per env (frames repeat across episodes)
     out: str = str(DEFAULT_CHECKPOINT)  # checkpoint path stem (.safetensors + .json)
     log: str | None = None  # CSV folder of SB3's logger (default: <out>-logs)
     progress: bool = True

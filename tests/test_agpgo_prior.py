@@ -327,7 +327,7 @@ def test_agpgo_corrects_intermediate_agents_before_stage_1(monkeypatch, intermed
     errors = []
     for _ in range(2):
         actions = {a: 2 if a == hp else 0 for a in env.agents[1:]}  # the H_P INTERMEDIATE, the rest DROP
-        ego_boxes = env.unwrapped.perception.ego_alone(env.unwrapped._sequence, env.unwrapped.frame_index, "d0")
+        ego_boxes = env.unwrapped.messages.ego_alone(env.unwrapped._sequence, env.unwrapped.frame_index, "d0")
         _, _, _, _, infos = env.step({"ego": np.array([2, 0]), **actions})
         last = env.unwrapped.last
         if intermediate:

@@ -1,4 +1,4 @@
-"""The perception cache counts what it really holds and keeps large values out of the malloc heap (issue 13, item 6)."""
+"""The message cache counts what it really holds and keeps large values out of the malloc heap (issue 13, item 6)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from hydra_env.data import DatasetConfig, SyntheticDataset
-from hydra_env.env.perception import OFFHEAP_MIN_BYTES, LRUCache, Perception, _buffers, _nbytes, _owned
+from hydra_env.env.cache import LRUCache, _buffers, _nbytes, _owned
+from hydra_env.env.messages import OFFHEAP_MIN_BYTES, MessageCache
 from hydra_env.env.types import Message
 from hydra_env.perception.types import Detections
 from hydra_env.runtime import anonymous_buffer, heap_stats
@@ -107,9 +108,9 @@ def test_evicted_large_values_return_their_memory() -> None:
     assert _rss_mb() - start < 60
 
 
-def test_perception_cache_accounts_every_buffer_it_holds_exactly_once() -> None:
+def test_message_cache_accounts_every_buffer_it_holds_exactly_once() -> None:
     src = SyntheticDataset(DatasetConfig(seed=3, num_sequences=1, num_frames=1, domains=("d0",)))
-    p = Perception(src)
+    p = MessageCache(src)
     truth = p.truth(0, 0)
     for model in ("pp-d0-s0", "second-d0-s3", "voxelnet-d0-s4"):
         for e in range(min(2, truth.num_agents)):
@@ -145,9 +146,9 @@ def _heap_garbage(mb: int) -> None:
 
 
 def test_heap_trimmer_returns_free_heap_pages_once_growth_passes_the_slack() -> None:
-    from hydra_env.runtime import HeapTrimmer, malloc_tuned, rss_bytes
+    from hydra_env.runtime import HeapTrimmer, rss_bytes, tune_allocator
 
-    if not malloc_tuned() or rss_bytes() is None:
+    if not tune_allocator() or rss_bytes() is None:
         pytest.skip("needs the tuned glibc allocator and /proc")
     trimmer = HeapTrimmer(slack=32 * MB)
     assert not trimmer.check() and trimmer.trims == 0  # the first call sets the floor
@@ -171,12 +172,12 @@ def test_heap_trimmer_can_be_switched_off(monkeypatch: pytest.MonkeyPatch) -> No
     assert off.slack is None and not off.check() and not off.check() and off.trims == 0
 
 
-def test_perception_trims_after_misses_and_counts_both_caches() -> None:
+def test_message_cache_trims_after_misses_and_counts_both_caches() -> None:
     src = SyntheticDataset(DatasetConfig(seed=3, num_sequences=1, num_frames=1, domains=("d0",)))
-    p = Perception(src, heap_slack=0)
+    p = MessageCache(src, heap_slack=0)
     calls = []
     p.heap_trimmer.check = lambda accounted=0: calls.append(accounted) or False  # type: ignore[method-assign]
     p.truth(0, 0)
     p.truth(0, 0)  # a hit: no check
     assert calls == [p.cache.stats.nbytes]
-    assert Perception(src, heap_slack=None).heap_trimmer.slack is None
+    assert MessageCache(src, heap_slack=None).heap_trimmer.slack is None

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import run_in_fresh_process
 
-from hydra_env.data import DatasetConfig, DatasetFileError, Frame, SyntheticDataset, write_dataset
+from hydra_env.data import DatasetConfig, DatasetFileError, DiskDataset, Frame, SyntheticDataset, write_dataset
 from hydra_env.data.storage import frame_to_arrays
 
 SMALL = DatasetConfig(seed=3, num_sequences=2, num_frames=3, domains=("d0", "d2"))
@@ -125,7 +125,7 @@ def test_identical_across_processes(dataset: SyntheticDataset):
 
 
 def test_disk_round_trip_is_identical(dataset: SyntheticDataset, disk_root: Path):
-    disk = SyntheticDataset.from_disk(disk_root)
+    disk = DiskDataset(disk_root)
     assert disk.config == dataset.config
     assert (disk.num_sequences, disk.num_frames) == (2, 3)
     for s in range(2):
@@ -143,7 +143,7 @@ def test_corrupt_and_missing_files_name_the_file(dataset: SyntheticDataset, tmp_
     data = bytearray(target.read_bytes())
     data[len(data) // 2] ^= 0xFF
     target.write_bytes(bytes(data))
-    disk = SyntheticDataset.from_disk(tmp_path)
+    disk = DiskDataset(tmp_path)
     disk.frame(0, 0)  # untouched frames still load
     with pytest.raises(DatasetFileError, match="frame_0001.npz"):
         disk.frame(0, 1)
@@ -151,10 +151,10 @@ def test_corrupt_and_missing_files_name_the_file(dataset: SyntheticDataset, tmp_
     with pytest.raises(DatasetFileError, match="missing.*frame_0000.npz"):
         disk.frame(0, 0)
     with pytest.raises(DatasetFileError, match="index.json"):
-        SyntheticDataset.from_disk(tmp_path / "nowhere")
+        DiskDataset(tmp_path / "nowhere")
     (tmp_path / "index.json").write_text("{not json")
     with pytest.raises(DatasetFileError, match="index.json"):
-        SyntheticDataset.from_disk(tmp_path)
+        DiskDataset(tmp_path)
 
 
 def test_config_validation():

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from hydra_env.perception import sparse as sp
 from hydra_env.perception.encoder import BEVEncoder
-from hydra_env.perception.grid import BEVGrid, base_frame_points, crop_to_range
+from hydra_env.perception.grid import BEVGrid, base_frame_points, crop_to_range, range_mask
 from hydra_env.perception.second import SecondEncoder
 from hydra_env.perception.sparse import (ConvBNReLU2d, SparseConv3d, SparseConvBNReLU, SparseTensor, SubMConv3d,
                                          block_conv_transpose2d, dense_weight, voxelize)
@@ -299,7 +299,7 @@ def test_encoder_ignores_points_outside_the_range(cls, arch, channels, cell, vox
 
 def occupancy(points: torch.Tensor, grid: BEVGrid) -> torch.Tensor:
     """``(ny, nx)`` float target: 1 where a point above 0.3 m (not ground) falls in the cell."""
-    p = points[sp.crop_mask(points, grid) & (points[:, 2] > 0.3)]
+    p = points[range_mask(points, grid) & (points[:, 2] > 0.3)]
     ix = ((p[:, 0] - grid.x_min) / grid.cell).long().clamp(0, grid.nx - 1)
     iy = ((p[:, 1] - grid.y_min) / grid.cell).long().clamp(0, grid.ny - 1)
     out = torch.zeros(grid.ny, grid.nx)

@@ -10,7 +10,7 @@ from hydra_env.config import AgentSpec, ChurnConfig, EnvConfig, PoseNoise, make_
 from hydra_env.data import DatasetConfig, SyntheticDataset
 from hydra_env.env.churn import kind_of
 from hydra_env.env.noise import PoseNoiseProcess
-from hydra_env.env.perception import LRUCache
+from hydra_env.env.cache import LRUCache
 from hydra_env.env.reward import ground_truth, score_step
 from hydra_env.env.spaces import observation_space_collaborator, pack_detections
 from hydra_env.perception.grid import BEVGrid

@@ -8,14 +8,15 @@ import pytest
 import torch
 
 from hydra_env.data import DatasetConfig, SyntheticDataset
-from hydra_env.perception.collaborative import CollaborativeModel, group_sample
+from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.fusion import PyramidFusion
-from hydra_env.perception.fusion_data import (FusionGroup, cache_frames, draw_groups, group_truth, neighbours,
-                                              relative_poses)
+from hydra_env.perception.training.fusion_data import (FusionGroup, cache_frames, draw_groups, group_truth, neighbours,
+                                                       relative_poses)
 from hydra_env.perception.grid import BEVGrid
-from hydra_env.perception.train_fusion import (FusionTrainConfig, evaluate_groups, fusion_batch_loss, fusion_options_of,
-                                               train_fusion)
+from hydra_env.perception.training.samples import group_sample
+from hydra_env.perception.training.train_fusion import (FusionTrainConfig, evaluate_groups, fusion_batch_loss,
+                                                        fusion_options_of, train_fusion)
 
 GRID = BEVGrid(cell=0.8)
 DATA = DatasetConfig(seed=11, num_sequences=1, num_frames=4, domains=("d0",))
@@ -107,7 +108,7 @@ def test_fusion_loss_trains_fusion_and_head_but_never_the_detector(frames, detec
 
 
 def test_training_resumes_to_the_same_weights_as_an_uninterrupted_run(frames, detector, tmp_path, monkeypatch):
-    from hydra_env.perception import train_fusion as tf
+    from hydra_env.perception.training import train_fusion as tf
 
     monkeypatch.setattr(tf, "build_model", lambda cfg, zoo_dir=None: _model_on(detector, cfg))
     common = dict(steps=4, batch_size=2, val_groups=2, checkpoint_every=1, log_every=1)
@@ -125,7 +126,7 @@ def test_training_resumes_to_the_same_weights_as_an_uninterrupted_run(frames, de
 
 
 def test_a_frozen_fused_head_stays_the_detectors_head(frames, detector, tmp_path, monkeypatch):
-    from hydra_env.perception import train_fusion as tf
+    from hydra_env.perception.training import train_fusion as tf
 
     monkeypatch.setattr(tf, "build_model", lambda cfg, zoo_dir=None: _model_on(detector, cfg))
     model, _, _ = train_fusion(FusionTrainConfig(out_dir=str(tmp_path), steps=2, batch_size=2, val_groups=2,
@@ -146,7 +147,7 @@ def _model_on(detector: Detector, cfg: FusionTrainConfig) -> CollaborativeModel:
 def test_residual_fusion_with_a_frozen_head_alone_is_the_detector(frames, detector, tmp_path, monkeypatch):
     """Residual fusion + frozen head: after training, the fused path on the ego's map alone gives the
     detector's very boxes and scores, while collaborators do change the output."""
-    from hydra_env.perception import train_fusion as tf
+    from hydra_env.perception.training import train_fusion as tf
 
     monkeypatch.setattr(tf, "build_model", lambda cfg, zoo_dir=None: _model_on(detector, cfg))
     model, _, _ = train_fusion(FusionTrainConfig(out_dir=str(tmp_path), steps=3, batch_size=2, val_groups=2,

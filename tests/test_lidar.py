@@ -21,7 +21,6 @@ from hydra_env.world.lidar import (
     LidarScan,
     LidarSpec,
     cast_scan,
-    ray_directions,
 )
 
 # Five beams at -30, -20, -10, 0, +10 deg; one ray per degree; no noise.
@@ -34,6 +33,11 @@ WALL = np.array([[10.0, 0.0, 2.0, 2.0, 4.0, 4.0, 0.0]])
 
 def rng(seed: int = 0) -> np.random.Generator:
     return np.random.default_rng(seed)
+
+
+def returns_from(scan: LidarScan, box_id: int) -> int:
+    """Number of returns of ``scan`` that hit box ``box_id``."""
+    return int(np.count_nonzero(scan.hit_ids == box_id))
 
 
 def ranges(scan: LidarScan) -> np.ndarray:
@@ -175,15 +179,15 @@ def test_occlusion_by_nearer_box():
     big = np.array([10.0, 0.0, 2.0, 1.0, 6.0, 4.0, 0.0])
     small = np.array([20.0, 0.0, 1.0, 1.0, 2.0, 2.0, 0.0])
     alone = cast_scan(CLEAN, SENSOR, small[None], np.array([2]), rng())
-    assert alone.points_per_id([2])[0] > 0
+    assert returns_from(alone, 2) > 0
     both = cast_scan(CLEAN, SENSOR, np.stack([big, small]), np.array([1, 2]), rng())
-    assert both.points_per_id([2])[0] == 0
-    assert both.points_per_id([1])[0] > 0
+    assert returns_from(both, 2) == 0
+    assert returns_from(both, 1) > 0
     # Partial occlusion: a narrow pole in front hides only some of the wall's columns.
     pole = np.array([5.0, 0.0, 2.0, 0.2, 0.2, 4.0, 0.0])
     part = cast_scan(CLEAN, SENSOR, np.stack([pole, WALL[0]]), np.array([3, 7]), rng())
-    n_wall = part.points_per_id([7])[0]
-    assert 0 < n_wall < 50 and part.points_per_id([3])[0] > 0
+    n_wall = returns_from(part, 7)
+    assert 0 < n_wall < 50 and returns_from(part, 3) > 0
 
 
 def test_exclude_ids_own_vehicle():
@@ -192,10 +196,10 @@ def test_exclude_ids_own_vehicle():
     ids = np.array([0, 7])
     pose = [0.0, 0.0, 1.8, 0.0]
     seen = cast_scan(CLEAN, pose, world, ids, rng())
-    assert seen.points_per_id([0])[0] > 0  # the roof blocks the steep beams
+    assert returns_from(seen, 0) > 0  # the roof blocks the steep beams
     scan = cast_scan(CLEAN, pose, world, ids, rng(), exclude_ids=[0])
-    assert scan.points_per_id([0])[0] == 0
-    assert scan.points_per_id([7])[0] > 0
+    assert returns_from(scan, 0) == 0
+    assert returns_from(scan, 7) > 0
     np.testing.assert_allclose(scan.points[scan.hit_ids == GROUND_ID, 2], -1.8, atol=1e-6)
     nothing_own = cast_scan(CLEAN, pose, WALL, np.array([7]), rng())
     assert np.array_equal(scan.points, nothing_own.points)
@@ -207,7 +211,7 @@ def test_sensor_inside_a_box_sees_the_world_anyway():
     pose = [0.0, 0.0, 1.8, 0.0]
     with_box = cast_scan(CLEAN, pose, np.stack([enclosing, WALL[0]]), np.array([0, 7]), rng())
     without = cast_scan(CLEAN, pose, WALL, np.array([7]), rng())
-    assert with_box.points_per_id([0])[0] == 0
+    assert returns_from(with_box, 0) == 0
     assert np.array_equal(with_box.points, without.points)
     assert np.array_equal(with_box.hit_ids, without.hit_ids)
 
@@ -215,7 +219,7 @@ def test_sensor_inside_a_box_sees_the_world_anyway():
 def test_range_cut():
     spec = LidarSpec("cut", 5, 10.0, -30.0, 360, max_range=8.0, min_range=3.0)
     scan = cast_scan(spec, SENSOR, WALL, np.array([7]), rng())
-    assert scan.points_per_id([7])[0] == 0  # the face is 9 m away
+    assert returns_from(scan, 7) == 0  # the face is 9 m away
     r = ranges(scan)
     assert np.all((r >= 3.0) & (r <= 8.0))
     # Only the -10 deg ring (5.76 m) survives; -30 (2 m) and -20 (2.92 m) are too close.
@@ -315,7 +319,7 @@ def test_box_across_the_azimuth_seam(yaw):
     az = azimuth_deg(scan)
     behind = scan.hit_ids == 1
     assert np.any(behind & (az > 170)) and np.any(behind & (az < -170))
-    assert scan.points_per_id([2])[0] > 0
+    assert returns_from(scan, 2) > 0
     xyz, ref_ids = brute_force(spec, pose, boxes, np.array([1, 2]))
     assert np.array_equal(scan.hit_ids, ref_ids)
     np.testing.assert_allclose(scan.points[:, :3], xyz, atol=2e-5, rtol=1e-6)
@@ -385,7 +389,6 @@ def test_points_are_in_the_sensor_frame():
     dist, idx = cKDTree(a_rot).query(b.points[:, :3])
     assert dist.max() < 1e-4
     assert np.array_equal(a.hit_ids[idx], b.hit_ids)
-    np.testing.assert_allclose(a.world_xyz(SENSOR)[idx], b.world_xyz([0, 0, 1.0, math.pi / 2]), atol=1e-4)
 
 
 _SCENE_BOXES, _SCENE_IDS = random_scene(17, m=20)
@@ -415,29 +418,11 @@ def test_rigid_motion_leaves_sensor_frame_points_unchanged(theta, tx, ty):
 # API details
 
 
-def test_points_per_id():
-    scan = cast_scan(CLEAN, SENSOR, WALL, np.array([7]), rng())
-    np.testing.assert_array_equal(scan.points_per_id(np.array([7, 99, -1, 7])), [50, 0, 1080, 50])
-    counts = scan.points_per_id(np.array([[7], [3]]))
-    assert counts.shape == (2, 1) and counts.dtype == np.int64
-    boxes, ids = random_scene(2)
-    scan = cast_scan(CLEAN, SENSOR, boxes, ids, rng())
-    query = np.r_[ids, 5000, -1]
-    naive = np.array([(scan.hit_ids == q).sum() for q in query])
-    np.testing.assert_array_equal(scan.points_per_id(query), naive)
-    empty = LidarScan(np.zeros((0, 4), np.float32), np.zeros(0, np.int64))
-    np.testing.assert_array_equal(empty.points_per_id([1, 2]), [0, 0])
-
-
-def test_spec_angles_and_ray_directions():
+def test_spec_angles():
     np.testing.assert_allclose(np.degrees(CLEAN.elevations()), [-30, -20, -10, 0, 10], atol=1e-12)
     az = CLEAN.azimuths()
     assert az.shape == (360,) and az[0] == 0.0 and az[-1] < 2 * math.pi
     np.testing.assert_allclose(np.diff(az), math.radians(1.0))
-    d = ray_directions(CLEAN)
-    assert d.shape == (CLEAN.num_rays, 3)
-    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
-    np.testing.assert_allclose(d[3 * 360], [1.0, 0.0, 0.0], atol=1e-12)  # channel 3 (0 deg), column 0
     one = LidarSpec("one", 1, 0.0, 0.0, 8, 10.0)
     np.testing.assert_allclose(one.elevations(), [0.0])
 

@@ -3,7 +3,7 @@
 Every array returned by ``reset`` / ``step`` (observations, infos, nested), by the wrappers and by
 ``render`` is modified in place, every returned dict and list is modified too, and the env must then
 behave exactly as an untouched twin: same rewards, observations and infos on later steps and after
-a reset to the same seed (when the perception cache serves the same frames again). ``env.last``
+a reset to the same seed (when the message cache serves the same frames again). ``env.last``
 (the last step's boxes and poses) is read-only. Also here: what is returned is the same in another
 process (same seed, same thread count).
 """

@@ -10,25 +10,23 @@ import numpy as np
 
 from conftest import ROOT, run_in_fresh_process
 from hydra_env.data import DatasetConfig, SyntheticDataset
-from hydra_env.env.perception import Perception
-from hydra_env.runtime import malloc_tuned, tune_malloc
+from hydra_env.env.messages import MessageCache
+from hydra_env.runtime import allocator_tuned, tune_allocator
 
 
-def test_perception_import_tunes_malloc_once_and_can_be_switched_off() -> None:
-    import hydra_env.perception  # noqa: F401
-
-    assert malloc_tuned() and tune_malloc() is True  # idempotent on Linux/glibc
-    code = "import hydra_env.perception, hydra_env.runtime as r; print(r.malloc_tuned())"
+def test_tune_allocator_tunes_once_and_can_be_switched_off() -> None:
+    assert tune_allocator() is True and allocator_tuned() and tune_allocator() is True  # idempotent on Linux/glibc
+    code = "import hydra_env.runtime as r; print(r.tune_allocator(), r.allocator_tuned())"
     out = subprocess.run([sys.executable, "-c", f"import sys; sys.path.insert(0, {str(ROOT)!r}); " + code],
                          capture_output=True, text=True, check=True,
                          env={**os.environ, "HYDRA_ENV_MALLOC_TUNING": "0"})
-    assert out.stdout.strip() == "False"
-    assert run_in_fresh_process(code, "0") == "True"
+    assert out.stdout.strip() == "False False"
+    assert run_in_fresh_process(code, "0") == "True True"
 
 
 def test_stage1_cache_returns_the_fusion_of_exactly_those_poses() -> None:
     src = SyntheticDataset(DatasetConfig(seed=3, num_sequences=1, num_frames=1, domains=("d0",)))
-    p = Perception(src)
+    p = MessageCache(src)
     truth = p.truth(0, 0)
     members = [(e, "pp-d0-s0", "d0") for e in range(1, min(3, truth.num_agents))]
     poses = np.array([[5.0, -3.0, 0.1], [-8.0, 2.0, -0.2]])[:len(members)]

@@ -18,10 +18,17 @@ from hydra_env.world.roads import (
     LAYOUT_KINDS,
     POLE,
     VEGETATION,
+    JunctionGeometry,
+    LayoutParams,
     RoadLayout,
+    SceneryParams,
+    ScenerySizes,
     bev_boxes_overlap,
+    build_junction,
     points_in_polygon,
     points_in_polygons,
+    sample_layout,
+    sample_scenery,
 )
 from hydra_env.world.scenario import Scenario, ScenarioConfig, ScenarioGenerator
 from hydra_env.world.traffic import PEDESTRIAN, SIZE_RANGES, TRUCK, VEHICLE, SignalController, sample_sizes
@@ -448,3 +455,29 @@ def test_geometry_helpers_agree():
     if bev_intersection_area is not None:
         area = bev_intersection_area(a, a)
         assert np.all(area[sat != (area > 0)] < 1e-6)
+
+
+def test_junction_geometry_matches_the_built_layout():
+    kw = dict(lanes_ew=2, lanes_ns=1, half_extent=100.0, half_length=160.0, corner_radius=6.0, missing_arm=1)
+    geo = JunctionGeometry.create(lane_width=3.5, sidewalk_width=3.5, crosswalk_width=3.0, parking_ew=True,
+                                  parking_ns=False, parking_width=2.5, **kw)
+    layout = build_junction(parking_ew=True, **kw)
+    assert geo.arms == [0, 2, 3] and geo.signal_groups == layout.signal_groups
+    for lane in layout.lanes:  # every lane ends (approach) or starts (exit) at its arm's stop line
+        end = lane.path.points[-1] if lane.inbound else lane.path.points[0]
+        np.testing.assert_allclose(end @ geo.direction(lane.arm), geo.stop_line[lane.arm])
+    stems = [c for c in layout.connectors if layout.lanes[c.from_lane].arm == 3]
+    assert {c.signal_group for c in stems} == {geo.signal_groups.index("t_stem")}
+    with pytest.raises(ValueError, match="corner_radius"):
+        build_junction(lanes_ew=1, lanes_ns=1, half_extent=100.0, half_length=160.0, corner_radius=3.0)
+    with pytest.raises(ValueError, match="stem"):
+        build_junction(lanes_ew=2, lanes_ns=1, half_extent=100.0, half_length=160.0, missing_arm=0)
+
+
+def test_scenery_sizes_default_and_override():
+    assert SceneryParams().sizes == ScenerySizes()
+    layout = sample_layout("intersection", np.random.default_rng(0), LayoutParams())
+    tall = SceneryParams(sizes=ScenerySizes(canopy_base=5.0))
+    scenery = sample_scenery(layout, np.random.default_rng(1), tall)
+    canopies = scenery.boxes[(scenery.kinds == VEGETATION) & (scenery.boxes[:, 2] - scenery.boxes[:, 5] / 2 > 1.0)]
+    assert len(canopies) and np.allclose(canopies[:, 2] - canopies[:, 5] / 2, 5.0)

@@ -1,6 +1,6 @@
 """Dataset storage safety (issue 13, item 4): all-or-nothing writes, locking, index integrity, read cache.
 
-Writers run in subprocesses that a hook (``storage._checkpoint``) pauses or kills with SIGKILL at
+Writers run in subprocesses that a hook (``storage.writer._checkpoint``) pauses or kills with SIGKILL at
 a chosen step of the write; datasets are tiny (16-beam d2 scans, 1-2 sequences x 2-3 frames).
 """
 
@@ -41,7 +41,7 @@ def hook(point):
         while not Path(spec["release"]).exists() and time.monotonic() < deadline:
             time.sleep(0.02)
 
-storage._checkpoint = hook
+storage.writer._checkpoint = hook
 config = DatasetConfig(seed=spec["seed"], num_sequences=spec["sequences"], num_frames=spec["frames"], domains=("d2",))
 try:
     storage.write_dataset(SyntheticDataset(config), spec["out"], progress=False, overwrite=spec["overwrite"])
@@ -174,7 +174,7 @@ def test_reader_between_the_renames_waits_then_reports_busy(written_a: Path, mon
     paused, release = written_a.parent / "paused", written_a.parent / "release"
     proc = start_writer(written_a, B, pause_at="aside", paused=str(paused), release=str(release))
     wait_for(paused, proc)
-    monkeypatch.setattr(storage, "_BUSY_WAIT_S", 0.2)
+    monkeypatch.setattr(storage.atomic, "_BUSY_WAIT_S", 0.2)
     with pytest.raises(DatasetBusyError, match="another process is writing"):
         DiskDataset(written_a)
     release.touch()
@@ -298,13 +298,13 @@ def test_one_file_cannot_serve_two_entries(written_a: Path):
 @pytest.fixture()
 def hash_counter(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     calls = [0]
-    real = storage._sha256
+    real = storage.reader.file_sha256
 
     def counted(data: bytes) -> str:
         calls[0] += 1
         return real(data)
 
-    monkeypatch.setattr(storage, "_sha256", counted)
+    monkeypatch.setattr(storage.reader, "file_sha256", counted)
     return calls
 
 
@@ -323,8 +323,8 @@ def test_each_file_is_hashed_once(written_a: Path, hash_counter: list[int]):
 
 def test_decoded_frames_are_cached_and_read_only(written_a: Path, monkeypatch: pytest.MonkeyPatch):
     reads = [0]
-    real = storage._read_file
-    monkeypatch.setattr(storage, "_read_file", lambda p: (reads.__setitem__(0, reads[0] + 1), real(p))[1])
+    real = storage.reader._read_file
+    monkeypatch.setattr(storage.reader, "_read_file", lambda p: (reads.__setitem__(0, reads[0] + 1), real(p))[1])
     disk = DiskDataset(written_a)
     for _ in range(3):
         for a in range(disk.frame(0, 0).num_agents):

@@ -169,7 +169,7 @@ def _threshold_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
 
 
 def _bev_examples(summary, results, out: Path) -> Path | None:  # noqa: ANN001
-    from hydra_env.data.render import _box_patches
+    from hydra_env.data.render import box_patches
 
     first = [r for r in results if r.job == results[0].job] if results else []
     if not first or not first[0].steps:
@@ -178,8 +178,8 @@ def _bev_examples(summary, results, out: Path) -> Path | None:  # noqa: ANN001
     fig, axes = _figure(len(first), width=3.6, height=3.8)
     for ax, r in zip(axes, first):
         s = r.steps[t]
-        _box_patches(ax, s.gt[0].astype(np.float64), "#2ca02c", fill=False, z=3, lw=1.2)
-        _box_patches(ax, s.final[0].astype(np.float64), "#d62728", fill=False, z=4, lw=0.8)
+        box_patches(ax, s.gt[0].astype(np.float64), "#2ca02c", fill=False, z=3, lw=1.2)
+        box_patches(ax, s.final[0].astype(np.float64), "#d62728", fill=False, z=4, lw=0.8)
         ax.plot([0], [0], marker="*", color="black", markersize=10)
         ax.set_xlim(-48, 48)
         ax.set_ylim(-48, 48)

@@ -1,9 +1,11 @@
 """Policy registry of the benchmark: names -> ``module:Class`` import strings (+ keyword arguments).
 
-``hydra_env`` never imports ``policies`` or ``baselines`` at import time (DESIGN.md: dependencies
-point down); the runner resolves these strings in its workers. A policy string is ``NAME``,
-``NAME(key=literal, ...)`` or ``package.module:Class(key=literal, ...)``; it never runs code of
-its own, and what it may import is restricted (issue 13):
+``hydra_env`` never imports ``policies`` or ``baselines`` (DESIGN.md: dependencies point down;
+``tests/test_public_api.py`` walks every module's imports); the runner resolves these strings in
+its workers. A policy string is ``NAME``, ``NAME(key=literal, ...)`` or
+``package.module:Class(key=literal, ...)``; it never runs code of its own, and what it may import
+is restricted (a string from a command line or a config file must not be a way to run arbitrary
+code):
 
 * ``NAME``: a built-in policy (:data:`POLICIES`) or a plugin, an entry point of the group
   ``hydra_env.policies`` (:data:`ENTRY_POINT_GROUP`) that an installed package declares, e.g. in its

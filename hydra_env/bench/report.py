@@ -22,12 +22,11 @@ from hydra_env import CLASS_NAMES
 from hydra_env.bench.intervals import (BOOTSTRAP_LEVEL, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CellAP, Difference,
                                        cell_intervals, paired_differences)
 from hydra_env.bench.runner import EpisodeResult, job_record
-from hydra_env.metrics import APTable
+from hydra_env.metrics import EVAL_IOUS, APTable
 
 __all__ = ["ap_records", "difference_records", "difference_table", "domain_score_table", "markdown_table",
            "routing_accuracy", "summarise", "write_outputs"]
 
-IOUS = (0.3, 0.5, 0.7)
 COLUMNS = (*CLASS_NAMES, "total")
 
 
@@ -42,9 +41,9 @@ def _cell(v: float | None, interval: tuple[float | None, float | None] | None = 
 def markdown_table(rows: dict[str, APTable], title: str = "", intervals: Mapping[str, CellAP] | None = None) -> str:
     """Rows = policies; columns = AP@0.3/0.5/0.7 x classes + total, each ``AP [low, high]`` when
     ``intervals`` (per row name) are given; the best point estimate of each column in bold."""
-    head = "| Method | " + " | ".join(f"AP@{t:g} {c}" for t in IOUS for c in COLUMNS) + " |"
-    sep = "|---" * (1 + len(IOUS) * len(COLUMNS)) + "|"
-    keys = [(t, None if c == "total" else c) for t in IOUS for c in COLUMNS]
+    head = "| Method | " + " | ".join(f"AP@{t:g} {c}" for t in EVAL_IOUS for c in COLUMNS) + " |"
+    sep = "|---" * (1 + len(EVAL_IOUS) * len(COLUMNS)) + "|"
+    keys = [(t, None if c == "total" else c) for t in EVAL_IOUS for c in COLUMNS]
     values = {name: [table.get(t, c) for t, c in keys] for name, table in rows.items()}
     best = [max((v[i] for v in values.values() if v[i] is not None), default=None) for i in range(len(keys))]
     lines = ([f"**{title}**", ""] if title else []) + [head, sep]
@@ -66,9 +65,9 @@ def _signed(d: Difference, iou: float) -> str:
 def difference_table(diffs: Sequence[Difference], title: str = "") -> str:
     """Paired differences of total AP (policy minus reference, same resampled episodes); ``*``
     marks an interval that excludes 0."""
-    lines = ([f"**{title}**", ""] if title else []) + [
-        "| Difference | " + " | ".join(f"AP@{t:g} total" for t in IOUS) + " |", "|---" * (1 + len(IOUS)) + "|"]
-    lines += [f"| {d.policy} - {d.reference} | " + " | ".join(_signed(d, t) for t in IOUS) + " |" for d in diffs]
+    head = "| Difference | " + " | ".join(f"AP@{t:g} total" for t in EVAL_IOUS) + " |"
+    lines = ([f"**{title}**", ""] if title else []) + [head, "|---" * (1 + len(EVAL_IOUS)) + "|"]
+    lines += [f"| {d.policy} - {d.reference} | " + " | ".join(_signed(d, t) for t in EVAL_IOUS) + " |" for d in diffs]
     return "\n".join(lines)
 
 
@@ -178,7 +177,7 @@ def ap_records(summary: dict[str, Any]) -> list[dict[str, Any]]:
     """One record per (cell, IoU, class): ``ap`` with ``ap_low`` / ``ap_high`` (None when absent)."""
     records = []
     for (preset, noise, tag, policy), cell in summary["intervals"].items():
-        for t in IOUS:
+        for t in EVAL_IOUS:
             for c in COLUMNS:
                 cls = None if c == "total" else c
                 low, high = cell.interval(t, cls)
@@ -191,7 +190,7 @@ def difference_records(summary: dict[str, Any]) -> list[dict[str, Any]]:
     """One record per (paired difference, IoU, class): ``diff``, ``low``, ``high``, ``excludes_zero``."""
     records = []
     for (preset, noise, tag, _, _), d in summary["differences"].items():
-        for t in IOUS:
+        for t in EVAL_IOUS:
             for c in COLUMNS:
                 cls = None if c == "total" else c
                 v, low, high = d.at(t, cls)

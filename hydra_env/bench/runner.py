@@ -2,7 +2,7 @@
 
 A *job* is one (preset, noise, world, seed): a worker builds the env once and plays the same
 episode (same sequence, same agents, same noise draws: ``reset(seed=...)`` fixes all of it) with
-every policy in turn, so the perception cache is shared across policies and the comparison is
+every policy in turn, so the message cache is shared across policies and the comparison is
 paired. The *world* is the dataset seed of the scenes (``BENCH_DATA_SEED + w``, ``--worlds``), the
 *seed* the sequence index inside it. Each step's final and ground-truth boxes come back to the
 parent, which pools AP per (preset, noise, tag, policy) over all episodes (the HEAL protocol needs
@@ -11,7 +11,6 @@ every frame's detections) and bootstraps it over episodes (:mod:`hydra_env.bench
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -24,7 +23,8 @@ import numpy as np
 from hydra_env.bench.policies import PolicySpec
 from hydra_env.data.synthetic import DatasetConfig
 from hydra_env.metrics import APTable, DetectionAccumulator
-from hydra_env.perception.train_config import TRAIN_DATA_SEED, VAL_DATA_SEED  # torch-free
+from hydra_env.perception.training.config import TRAIN_DATA_SEED, VAL_DATA_SEED  # torch-free
+from hydra_env.runtime import tune_allocator
 
 __all__ = ["BENCH_DATA_SEED", "HELDOUT_WORLD_SEEDS", "RESERVED_DATA_SEEDS", "EpisodeResult", "Job", "StepRecord", "accumulate",
            "reset_seed", "run_job", "run_jobs", "world_seeds"]
@@ -131,40 +131,49 @@ def reset_seed(job: Job) -> int:
 def run_job(job: Job) -> list[EpisodeResult]:
     """Play ``job``'s episode once per policy (in this process)."""
     import hydra_env
-    from hydra_env.env.public import public_infos
 
     env = hydra_env.parallel_env(job.preset, pose_noise=job.noise, dataset=_dataset(job), **dict(job.overrides))
-    out = []
-    for spec in job.policies:
-        policy = spec.build()
-        result = EpisodeResult(job, spec.name)
-        t0 = time.perf_counter()
-        obs, infos = env.reset(seed=reset_seed(job), options={"sequence": job.seed})
-        policy.reset(env)
-        while env.agents:
-            kinds = {a: infos[a]["truth"]["kind"] for a in env.agents if a != "ego"}
-            live = set(env.agents)  # obs/infos also hold the last entries of agents that just left
-            actions = policy.act({a: o for a, o in obs.items() if a in live},
-                                 public_infos({a: i for a, i in infos.items() if a in live}))
-            explain = policy.explain() if hasattr(policy, "explain") else {}
-            obs, rewards, _, _, infos = env.step(actions)
-            last = env.last
-            ego = infos.get("ego", {})
-            result.steps.append(StepRecord(
-                final=(last.final.boxes.astype(np.float32), last.final.scores.astype(np.float32),
-                       last.final.labels.astype(np.int8)),
-                gt=(last.gt.boxes.astype(np.float32), last.gt.labels.astype(np.int8)),
-                step_ms=float(last.timings_ms.get("step_total", 0.0)), collaborators=len(last.routes),
-                routes={a: r.name for a, r in last.routes.items()}, kinds=kinds,
-                domain_scores=dict(explain.get("domain_scores", {})),
-                iterations={k: int(v) for k, v in ego.get("alignment_iterations", {}).items()},
-                reward=float(rewards.get("ego", 0.0))))
-        result.wall_s = time.perf_counter() - t0
-        out.append(result)
-    return out
+    return [_play_episode(env, job, spec) for spec in job.policies]
+
+
+def _play_episode(env: Any, job: Job, spec: PolicySpec) -> EpisodeResult:
+    """One episode of ``job`` played by the policy of ``spec`` on ``env``; every step recorded."""
+    from hydra_env import EGO, public_infos
+
+    policy = spec.build()
+    result = EpisodeResult(job, spec.name)
+    t0 = time.perf_counter()
+    obs, infos = env.reset(seed=reset_seed(job), options={"sequence": job.seed})
+    policy.reset(env)
+    while env.agents:
+        kinds = {a: infos[a]["truth"]["kind"] for a in env.agents if a != EGO}
+        live = set(env.agents)  # obs/infos also hold the last entries of agents that just left
+        actions = policy.act({a: o for a, o in obs.items() if a in live},
+                             public_infos({a: i for a, i in infos.items() if a in live}))
+        explain = policy.explain() if hasattr(policy, "explain") else {}
+        obs, rewards, _, _, infos = env.step(actions)
+        result.steps.append(_step_record(env.last, infos.get(EGO, {}), float(rewards.get(EGO, 0.0)), kinds, explain))
+    result.wall_s = time.perf_counter() - t0
+    return result
+
+
+def _step_record(last: Any, ego_info: dict[str, Any], reward: float, kinds: dict[str, str],
+                 explain: dict[str, Any]) -> StepRecord:
+    """What the report keeps of one step: the env's ``last`` step, the ego's info and reward, the
+    collaborators' true kinds and the policy's ``explain()``."""
+    return StepRecord(
+        final=(last.final.boxes.astype(np.float32), last.final.scores.astype(np.float32),
+               last.final.labels.astype(np.int8)),
+        gt=(last.gt.boxes.astype(np.float32), last.gt.labels.astype(np.int8)),
+        step_ms=float(last.timings_ms.get("step_total", 0.0)), collaborators=len(last.routes),
+        routes={a: r.name for a, r in last.routes.items()}, kinds=kinds,
+        domain_scores=dict(explain.get("domain_scores", {})),
+        iterations={k: int(v) for k, v in ego_info.get("alignment_iterations", {}).items()},
+        reward=reward)
 
 
 def _init_worker() -> None:
+    tune_allocator()  # the detectors' speed-up (hydra_env/runtime.py), before the worker allocates
     import torch
 
     torch.set_num_threads(1)
@@ -195,10 +204,6 @@ def accumulate(results: Sequence[EpisodeResult], key: Callable[[EpisodeResult], 
         for s in r.steps:
             acc.add_frame(s.final[0], s.final[1], s.final[2], s.gt[0], s.gt[1])
     return {k: a.table() for k, a in accs.items()}
-
-
-def default_workers() -> int:
-    return max(1, min(4, os.cpu_count() or 1))
 
 
 def job_record(job: Job) -> dict[str, Any]:

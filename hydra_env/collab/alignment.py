@@ -27,9 +27,10 @@ Decisions
   associations are gross (metres, not centimetres); Cauchy is redescending, so a 3 m outlier keeps a
   weight of about 0.03 and a pull of about 0.08 m, whereas Huber keeps a constant pull of ``delta``
   per outlier and biases the pose. Its non-convexity is harmless here: the anchors are fixed and the
-  reported pose starts within about a metre. Measured on the issue's synthetic scenes (3 agents, 30
-  anchors, 0.4 m / 0.4 deg pose noise, 10% of boxes 3 m off; mean of 20 scenes), one round: no
-  kernel 0.204 m, Huber 0.5 0.062 m, Cauchy 1.0 0.050 m, Cauchy 0.5 0.026 m.
+  reported pose starts within about a metre. Measured on the synthetic scenes of
+  ``tests/test_alignment.py`` (3 agents, 30 anchors, 0.4 m / 0.4 deg pose noise, 10% of boxes 3 m
+  off; mean of 20 scenes), one round: no kernel 0.204 m, Huber 0.5 0.062 m, Cauchy 1.0 0.050 m,
+  Cauchy 0.5 0.026 m.
 * **Two rounds** (``rounds=2``): match with the wide gate at the reported poses and solve, then
   re-match with the tight ``rematch_distance`` at the corrected poses and solve again from there.
   The second round drops the far outliers the kernel only down-weighted (0.021 m with any kernel on
@@ -85,6 +86,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from hydra_env.checks import check_field
 from hydra_env.collab.pose_graph import PoseGraph, PoseGraphConfig, PoseGraphResult, solve_pose_graph
 from hydra_env.geometry.transforms import transform_boxes, wrap_angle
 from hydra_env.perception.types import Detections
@@ -97,11 +99,6 @@ UNCORRECTED_VARIANCE = 1e6
 _IDENTITY = np.zeros(3)
 
 
-def _check(cond: bool, cls: str, name: str, value: object, must: str) -> None:
-    if not cond:
-        raise ValueError(f"{cls}.{name} must be {must}; got {value!r}")
-
-
 def _number(value: object, low: float, strict: bool = False) -> bool:
     if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
         return False
@@ -109,10 +106,10 @@ def _number(value: object, low: float, strict: bool = False) -> bool:
 
 
 def _check_common(c: str, cfg: CoAlignConfig | AGPGOConfig) -> None:
-    _check(_number(cfg.min_score, 0.0) and cfg.min_score <= 1.0, c, "min_score", cfg.min_score, "in [0, 1]")
+    check_field(_number(cfg.min_score, 0.0) and cfg.min_score <= 1.0, c, "min_score", cfg.min_score, "in [0, 1]")
     ok = isinstance(cfg.yaw_free_labels, tuple) and all(isinstance(v, int) for v in cfg.yaw_free_labels)
-    _check(ok, c, "yaw_free_labels", cfg.yaw_free_labels, "a tuple of int labels")
-    _check(isinstance(cfg.solver, PoseGraphConfig), c, "solver", cfg.solver, "a PoseGraphConfig")
+    check_field(ok, c, "yaw_free_labels", cfg.yaw_free_labels, "a tuple of int labels")
+    check_field(isinstance(cfg.solver, PoseGraphConfig), c, "solver", cfg.solver, "a PoseGraphConfig")
 
 
 @dataclass(frozen=True)
@@ -129,14 +126,14 @@ class CoAlignConfig:
 
     def __post_init__(self) -> None:
         c = "CoAlignConfig"
-        _check(_number(self.cluster_distance, 0.0, strict=True), c, "cluster_distance", self.cluster_distance,
-               "a finite number > 0")
-        _check(isinstance(self.min_landmarks, int) and self.min_landmarks >= 1, c, "min_landmarks",
-               self.min_landmarks, "an int >= 1")
-        _check(_number(self.yaw_var_threshold, 0.0, strict=True), c, "yaw_var_threshold", self.yaw_var_threshold,
-               "a finite number > 0")
-        _check(_number(self.max_unstable_fraction, 0.0, strict=True) and self.max_unstable_fraction <= 1.0, c,
-               "max_unstable_fraction", self.max_unstable_fraction, "in (0, 1]")
+        check_field(_number(self.cluster_distance, 0.0, strict=True), c, "cluster_distance", self.cluster_distance,
+                    "a finite number > 0")
+        check_field(isinstance(self.min_landmarks, int) and self.min_landmarks >= 1, c, "min_landmarks",
+                    self.min_landmarks, "an int >= 1")
+        check_field(_number(self.yaw_var_threshold, 0.0, strict=True), c, "yaw_var_threshold", self.yaw_var_threshold,
+                    "a finite number > 0")
+        check_field(_number(self.max_unstable_fraction, 0.0, strict=True) and self.max_unstable_fraction <= 1.0, c,
+                    "max_unstable_fraction", self.max_unstable_fraction, "in (0, 1]")
         _check_common(c, self)
 
 
@@ -165,13 +162,13 @@ class AGPGOConfig:
         for name in ("match_distance", "rematch_distance", "match_yaw", "anchor_std", "prior_min_pos_std",
                      "prior_min_yaw_std"):
             v = getattr(self, name)
-            _check(_number(v, 0.0, strict=True), c, name, v, "a finite number > 0")
-        _check(isinstance(self.rounds, int) and self.rounds >= 1, c, "rounds", self.rounds, "an int >= 1")
-        _check(isinstance(self.min_matches, int) and self.min_matches >= 2, c, "min_matches", self.min_matches,
-               "an int >= 2")
+            check_field(_number(v, 0.0, strict=True), c, name, v, "a finite number > 0")
+        check_field(isinstance(self.rounds, int) and self.rounds >= 1, c, "rounds", self.rounds, "an int >= 1")
+        check_field(isinstance(self.min_matches, int) and self.min_matches >= 2, c, "min_matches", self.min_matches,
+                    "an int >= 2")
         for name in ("gamma", "beta"):
             v = getattr(self, name)
-            _check(_number(v, 0.0), c, name, v, "a finite number >= 0")
+            check_field(_number(v, 0.0), c, name, v, "a finite number >= 0")
         _check_common(c, self)
 
 

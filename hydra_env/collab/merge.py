@@ -6,11 +6,11 @@ above the late score threshold), and returns one set of boxes, highest score fir
 class-agnostic rotated BEV IoU strictly above ``iou`` (0.15, OpenCOOD's late-fusion NMS), as in
 the default. Why more than NMS: NMS keeps one box per object and throws away every other agent's
 estimate of it, and the heads' scores are calibrated differently. Measured on held-out worlds
-(issue 12): ``"wbf"`` raises AP wherever late boxes exist (most for pedestrians, and trucks at
-IoU 0.7: independent views average out each view's localisation error); ``"anchor"`` and
-``"calibrated"`` lower it, because a head's score tracks how well that agent sees the object, so
-the higher-scored box is usually the better-localised one whichever head made it. The operators
-(:data:`MERGE_OPERATORS`):
+(``docs/results.md``, "Stage-2 merging"): ``"wbf"`` raises AP wherever late boxes exist (most for
+pedestrians, and trucks at IoU 0.7: independent views average out each view's localisation error);
+``"anchor"`` and ``"calibrated"`` lower it, because a head's score tracks how well that agent sees
+the object, so the higher-scored box is usually the better-localised one whichever head made it.
+The operators (:data:`MERGE_OPERATORS`):
 
 * ``"nms"`` (default, the paper's and OpenCOOD's operator): everything stacked, greedy rotated NMS
   by score; kept boxes are not averaged.

@@ -67,6 +67,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotrs
 
+from hydra_env.checks import check_field
 from hydra_env.geometry.transforms import wrap_angle
 
 __all__ = [
@@ -88,14 +89,9 @@ KERNELS: tuple[str, ...] = ("none", "huber", "cauchy")
 Kernel = Literal["none", "huber", "cauchy"]
 
 
-def _check(cond: bool, cls: str, name: str, value: object, must: str) -> None:
-    if not cond:
-        raise ValueError(f"{cls}.{name} must be {must}; got {value!r}")
-
-
 def _positive(cls: str, name: str, value: object) -> None:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
-    _check(ok, cls, name, value, "a finite number > 0")
+    check_field(ok, cls, name, value, "a finite number > 0")
 
 
 @dataclass(frozen=True)
@@ -115,8 +111,8 @@ class PoseGraphConfig:
         c = "PoseGraphConfig"
         for name in ("max_iterations", "max_trials"):
             v = getattr(self, name)
-            _check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, c, name, v, "an int >= 1")
-        _check(self.kernel in KERNELS, c, "kernel", self.kernel, f"one of {KERNELS}")
+            check_field(isinstance(v, int) and not isinstance(v, bool) and v >= 1, c, name, v, "an int >= 1")
+        check_field(self.kernel in KERNELS, c, "kernel", self.kernel, f"one of {KERNELS}")
         for name in ("kernel_delta", "step_tol", "cost_tol", "initial_lambda", "singular_tol"):
             _positive(c, name, getattr(self, name))
 
@@ -146,7 +142,7 @@ class PoseGraph:
         }
         for name in ("edge_agent", "edge_landmark", "prior_agent"):
             v = np.asarray(getattr(self, name))
-            _check(v.size == 0 or np.issubdtype(v.dtype, np.integer), c, name, v.dtype, "integer indices")
+            check_field(v.size == 0 or np.issubdtype(v.dtype, np.integer), c, name, v.dtype, "integer indices")
         for name, dtype in cast.items():
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=dtype))
         a, n_lm, e = len(self.agent_poses), len(self.landmark_poses), len(self.edge_agent)
@@ -158,14 +154,14 @@ class PoseGraph:
         }
         for name, shape in shapes.items():
             v = getattr(self, name)
-            _check(v.shape == shape, c, name, v.shape,
-                   f"of shape {shape} (A={a} agents, L={n_lm} landmarks, E={e} edges, P={n_p} priors)")
-        _check(bool(np.all((self.edge_agent >= 0) & (self.edge_agent < a))), c, "edge_agent", self.edge_agent,
-               f"indices in [0, {a})")
-        _check(bool(np.all((self.edge_landmark >= 0) & (self.edge_landmark < n_lm))), c, "edge_landmark",
-               self.edge_landmark, f"indices in [0, {n_lm})")
-        _check(bool(np.all((self.prior_agent >= 0) & (self.prior_agent < a))), c, "prior_agent", self.prior_agent,
-               f"indices in [0, {a})")
+            check_field(v.shape == shape, c, name, v.shape,
+                        f"of shape {shape} (A={a} agents, L={n_lm} landmarks, E={e} edges, P={n_p} priors)")
+        check_field(bool(np.all((self.edge_agent >= 0) & (self.edge_agent < a))), c, "edge_agent", self.edge_agent,
+                    f"indices in [0, {a})")
+        check_field(bool(np.all((self.edge_landmark >= 0) & (self.edge_landmark < n_lm))), c, "edge_landmark",
+                    self.edge_landmark, f"indices in [0, {n_lm})")
+        check_field(bool(np.all((self.prior_agent >= 0) & (self.prior_agent < a))), c, "prior_agent", self.prior_agent,
+                    f"indices in [0, {a})")
 
     @property
     def n_edges(self) -> int:

@@ -7,7 +7,9 @@ shows as shadows: ground behind an object receives no returns from the agent tha
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,7 +19,10 @@ from hydra_env.geometry.iou import box_corners_bev
 from hydra_env.world.lidar import GROUND_ID
 from hydra_env.world.roads import RoadLayout
 
-__all__ = ["render_frame", "CLASS_COLORS"]
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+__all__ = ["CLASS_COLORS", "box_patches", "render_frame"]
 
 CLASS_COLORS: tuple[str, ...] = ("#1f77b4", "#d62728", "#ff7f0e")
 """Box colours by label: vehicle, pedestrian, truck."""
@@ -41,7 +46,9 @@ def _draw_layout(ax, layout: RoadLayout) -> None:  # noqa: ANN001 - matplotlib A
                                          colors="#9a9a9a", linewidths=0.6, linestyles=(0, (4, 4)), zorder=3))
 
 
-def _box_patches(ax, boxes: np.ndarray, colors, fill: bool, z: int, lw: float = 1.0) -> None:  # noqa: ANN001
+def box_patches(ax: Axes, boxes: np.ndarray, colors: str | Sequence[str], fill: bool, z: int, lw: float = 1.0) -> None:
+    """Draw ``(N, 7)`` boxes on ``ax`` as BEV rectangles (outlined ones with a heading tick) at z-order
+    ``z``: shared by frame, env and bench renderings so boxes look the same everywhere."""
     from matplotlib.collections import LineCollection, PolyCollection
 
     if len(boxes) == 0:
@@ -77,7 +84,7 @@ def render_frame(
     ax.set_facecolor("#f7f7f7")
     if layout is not None:
         _draw_layout(ax, layout)
-    _box_patches(ax, frame.clutter_boxes, "#b3a89a", fill=True, z=4, lw=0.3)
+    box_patches(ax, frame.clutter_boxes, "#b3a89a", fill=True, z=4, lw=0.3)
 
     legend = []
     for a in range(frame.num_agents):
@@ -96,7 +103,7 @@ def render_frame(
                              label=f"{name} ({len(pts)} pts)"))
 
     colors = [CLASS_COLORS[int(lbl)] for lbl in frame.object_labels]
-    _box_patches(ax, frame.object_boxes, colors, fill=False, z=8, lw=1.1)
+    box_patches(ax, frame.object_boxes, colors, fill=False, z=8, lw=1.1)
     legend += [Line2D([], [], color=c, label=n) for c, n in zip(CLASS_COLORS, CLASS_NAMES)]
 
     ex, ey = frame.agent_poses[0, :2]

@@ -8,11 +8,10 @@ and access orders, and adding a domain never changes the scans of another.
 
 from __future__ import annotations
 
-import os
 import zlib
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -23,9 +22,6 @@ from hydra_env.world.lidar import LidarScan, cast_scan
 from hydra_env.world.roads import RoadLayout
 from hydra_env.world.shapes import object_parts
 from hydra_env.world.scenario import Scenario, ScenarioConfig, ScenarioGenerator
-
-if TYPE_CHECKING:
-    from hydra_env.data.storage import DiskDataset
 
 __all__ = ["MAX_FRAMES", "MAX_SEQUENCES", "DatasetConfig", "SyntheticDataset"]
 
@@ -162,14 +158,6 @@ class SyntheticDataset(FrameSource):
         exclude = sc.object_ids[own : own + 1] if own >= 0 else np.zeros(0, dtype=np.int64)
         return cast_scan(get_domain(domain), np.array([x, y, sc.agent_sensor_heights[agent], yaw]), parts, part_ids,
                          rng, reflectivity=part_reflectivity, exclude_ids=exclude)
-
-    # -- disk --------------------------------------------------------------------------------
-    @classmethod
-    def from_disk(cls, root: str | os.PathLike[str]) -> DiskDataset:
-        """Serve a dataset written by :func:`hydra_env.data.storage.write_dataset` (lazy loading)."""
-        from hydra_env.data.storage import DiskDataset  # storage imports this module
-
-        return DiskDataset(root)
 
     # -- internals ---------------------------------------------------------------------------
     def _make_scenario(self, sequence: int) -> Scenario:

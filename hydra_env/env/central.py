@@ -32,8 +32,8 @@ from gymnasium import spaces
 
 from hydra_env.env.router_features import RouterObservation
 from hydra_env.env.spaces import copy_tree
-from hydra_env.env.types import Route
-from hydra_env.env.wrappers import EGO, FixedSlots, slot_name
+from hydra_env.env.types import EGO, Alignment, Route
+from hydra_env.env.wrappers import FixedSlots, slot_name
 
 __all__ = ["ENV_ID", "CentralRouterEnv"]
 
@@ -66,7 +66,7 @@ class CentralRouterEnv(gym.Env):
         self.smoothing = bool(smoothing)
         self.view = RouterObservation.for_env(base, slots)
         self.observation_space = self.view.space()
-        self.action_space = spaces.MultiDiscrete(np.full(slots + 1, 3, dtype=np.int64))
+        self.action_space = spaces.MultiDiscrete(np.array([len(Route)] * slots + [len(Alignment)], dtype=np.int64))
         self._obs: dict[str, np.ndarray] | None = None
 
     @property
@@ -120,7 +120,7 @@ class CentralRouterEnv(gym.Env):
                     and bool(np.all(np.isfinite(a)) and np.all(a == np.round(a))))
         if not integral:
             raise ValueError(f"action must be {self.slots + 1} integers [route per slot..., alignment]; got {action!r}")
-        if np.any(a < 0) or np.any(a > 2):
+        if np.any(a < 0) or np.any(a >= self.action_space.nvec):
             raise ValueError(f"action entries must be in 0..2 (routes 0 DROP 1 LATE 2 INTERMEDIATE, then alignment "
                              f"0 NONE 1 COALIGN 2 AG_PGO); got {a.tolist()}")
         return a.astype(np.int64)

@@ -10,7 +10,7 @@ import numpy as np
 from hydra_env.config import AgentSpec, ChurnConfig
 from hydra_env.data.frame import Frame
 from hydra_env.env.noise import PoseNoiseProcess
-from hydra_env.env.types import Collaborator
+from hydra_env.env.types import EGO_INDEX, Collaborator
 from hydra_env.perception.types import ModelInfo
 
 __all__ = ["Churn", "kind_of"]
@@ -29,7 +29,8 @@ class Churn:
     """The live collaborators of an episode and the process that changes them.
 
     ``pool`` holds the fresh ids (used in order, never twice per episode); ``model_info(name)``
-    gives a zoo model's metadata. Entity indices refer to the frame's agents (0 is the ego).
+    gives a zoo model's metadata. A collaborator is bound to a world id (``Collaborator.world_id``);
+    masks over agents follow the frame's agent arrays (agent index 0 is the ego).
     """
 
     def __init__(self, config: ChurnConfig, comm_range: float, pool: list[str], ego: ModelInfo,
@@ -44,6 +45,7 @@ class Churn:
         self.failed_joins = 0
 
     def reset(self) -> None:
+        """Forget every collaborator and rewind the id pool (a new episode)."""
         self.live = {}
         self.next_id = 0
         self.failed_joins = 0
@@ -51,38 +53,35 @@ class Churn:
     # -- queries ----------------------------------------------------------------------------
     def in_range(self, truth: Frame) -> np.ndarray:
         """Mask over the frame's agents within comm range of the ego (the ego excluded)."""
-        d = np.hypot(*(truth.agent_poses[:, :2] - truth.agent_poses[0, :2]).T)
+        d = np.hypot(*(truth.agent_poses[:, :2] - truth.agent_poses[EGO_INDEX, :2]).T)
         mask = d <= self.comm_range
-        mask[0] = False
+        mask[EGO_INDEX] = False
         return mask
-
-    def entity_index(self, truth: Frame, collaborator: Collaborator) -> int:
-        return truth.agent_index(collaborator.entity)
 
     # -- changes ----------------------------------------------------------------------------
     def join(self, spec: AgentSpec, truth: Frame, step: int, rng: np.random.Generator) -> Collaborator | None:
-        """Bind a new agent of kind ``spec`` to a random free entity in range; None if none is free
-        or the id pool is spent."""
-        bound = {c.entity for c in self.live.values()}
+        """Bind a new agent of kind ``spec`` to a random free world entity in range; None if none is
+        free or the id pool is spent."""
+        bound = {c.world_id for c in self.live.values()}
         free = [int(i) for i in np.flatnonzero(self.in_range(truth)) if int(truth.agent_ids[i]) not in bound]
         if not free or self.next_id >= len(self.pool):
             self.failed_joins += 1
             return None
-        entity = free[int(rng.integers(len(free)))]
+        agent_index = free[int(rng.integers(len(free)))]
         info = self.model_info(spec.model)
         domain = spec.domain or info.domain
         lifetime = self.config.mean_lifetime
         leaves = None if lifetime is None else step + max(1, int(round(rng.exponential(lifetime))))
         noise = PoseNoiseProcess(self.config.noise_of(spec), rng.spawn(1)[0])
-        c = Collaborator(agent_id=self.pool[self.next_id], entity=int(truth.agent_ids[entity]), model=spec.model,
+        c = Collaborator(agent_id=self.pool[self.next_id], world_id=int(truth.agent_ids[agent_index]), model=spec.model,
                          domain=domain, kind=kind_of(info, domain, self.ego), arch=info.arch, joined_step=step,
                          leaves_step=leaves, noise_state=noise)
         self.next_id += 1
         self.live[c.agent_id] = c
         return c
 
-    def initial(self, truth: Frame, rng: np.random.Generator) -> list[Collaborator]:
-        """The agents present at reset (``config.initial``, in order)."""
+    def join_initial(self, truth: Frame, rng: np.random.Generator) -> list[Collaborator]:
+        """Join the agents present at reset (``config.initial``, in order); those that joined."""
         joined = [self.join(spec, truth, 0, rng) for spec in self.config.initial]
         return [c for c in joined if c is not None]
 
@@ -92,7 +91,7 @@ class Churn:
         in_range = self.in_range(truth)
         for a, c in self.live.items():
             expired = c.leaves_step is not None and step >= c.leaves_step
-            away = self.config.leave_out_of_range and not in_range[truth.agent_index(c.entity)]
+            away = self.config.leave_out_of_range and not in_range[truth.agent_index(c.world_id)]
             if expired or away:
                 gone.append(a)
         for a in gone:

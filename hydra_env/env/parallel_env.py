@@ -1,26 +1,69 @@
 """``HydraParallelEnv``: heterogeneous collaborative perception as a PettingZoo ``ParallelEnv``.
 
+| Creation           | `hydra_env.parallel_env("latent")` (presets `latent`, `arch`, `churn`)        |
+|--------------------|-------------------------------------------------------------------------------|
+| Actions            | Discrete (collaborators), MultiDiscrete (ego)                                 |
+| Parallel API       | Yes                                                                           |
+| Manual Control     | No                                                                            |
+| Agents             | `agents= ['ego', 'cav_000', 'cav_001', ...]` (the live ones; they churn)      |
+| Agents             | 1 ego + up to `max_agents` (16); `latent`, `arch`: 3, `churn`: 1 + arrivals   |
+| Action Shape       | ego `(2,)`; collaborator `()`                                                 |
+| Action Values      | ego `[alignment 0..2, smoothing 0..1]`; collaborator route `0..2`             |
+| Observation Shape  | `Dict` per agent: `(max_boxes, 8)` boxes + labels + mask, pose, ... (below)   |
+| Observation Values | boxes, poses, features: reals; labels `0..2`; masks `{0, 1}`                  |
+| Rewards            | the frame's AP at `reward_iou` (default 0.5), the same for every live agent   |
+
 Each episode plays frames of one dataset sequence from the ego vehicle's point of view. Agents
 join (bound to a CAV or RSU in communication range, with a kind drawn from the config: backbone,
 domain, seed, pose noise) and leave (lifetime over or out of range); ids are fresh per episode
 (``"ego"``, ``"cav_000"``, ...). Every frame each collaborator sends its feature map, its boxes and
-its noisy pose; observations hold its boxes, the ego's local decoding of its map (B_pred), its
-reported pose and claimed architecture.
+its noisy pose.
 
-Actions apply to the frame last observed. A collaborator picks ``0 DROP, 1 LATE, 2 INTERMEDIATE``;
-the ego picks ``[alignment, smoothing]``. The env then runs stage 1 (ego + INTERMEDIATE maps,
-through ``adapt`` when shapes differ, warped with the reported poses, fused by the ego's fusion
-net), stage 2 (LATE boxes projected with their poses, merged with stage 1's by rotated NMS or the
-``stage2_merge`` operator of the config) and scores the final boxes with the frame's AP at
-``reward_iou``, the same reward for every live agent (0.0 for agents that joined this step).
-``infos["ego"]`` has the per-class AP table of the step at 0.3/0.5/0.7, the routes and timings;
-``infos[a]["truth"]`` the privileged kind of each collaborator; ``env.accumulator`` the episode's
-AP. Invalid actions raise ``ValueError`` (naming agent and value) before anything changes: an ego
-action is two ints (a bool such as ``[0, True]`` is refused, not read as 1), a route one int.
-``reset`` takes ``seed`` (None or an int >= 0) and ``options`` (None or a dict whose only key is
-``"sequence"``, an int index); anything else raises ``ValueError`` before the env changes (the one
-exception: PettingZoo's API test probes ``options={"options": 1}``, which is ignored), and
-``step`` before the first ``reset`` raises ``RuntimeError`` saying so.
+**Observations.** Boxes are ``(max_boxes, 8)`` float32 rows ``x, y, z, l, w, h, yaw, score``
+(highest score first, zero padded) with ``_labels`` ``(max_boxes,)`` (``0 vehicle, 1 pedestrian,
+2 truck``) and ``_mask`` ``(max_boxes,)`` (1 for a real box):
+
+- ego: ``detections`` (its own detector's boxes), ``num_collaborators`` (``Discrete(max_agents +
+  1)``), ``action_mask`` (a tuple of ``MultiBinary(3)`` alignments and ``MultiBinary(2)``
+  smoothing, as Gymnasium's ``sample(mask=...)`` takes).
+- collaborator: ``detections`` (the boxes it sends, its own frame), ``local_detections`` (B_pred:
+  the ego's local decoding of its map), ``pose`` (its reported pose relative to the ego, ``x m, y m,
+  yaw rad`` float32), ``architecture`` (the one it claims: index into ``ARCHITECTURES``),
+  ``action_mask`` (``MultiBinary(3)``) and, with ``observe_features``, ``features`` (its map adapted
+  to the ego's grid, ``(C, H, W)`` float32).
+
+**Actions** apply to the frame last observed. A collaborator picks its route ``0 DROP, 1 LATE,
+2 INTERMEDIATE``; the ego picks ``[alignment (0 NONE, 1 COALIGN, 2 AG_PGO), smoothing (0 off, 1
+on)]``. The env then runs stage 1 (ego + INTERMEDIATE maps, through ``adapt`` when shapes differ,
+warped with the reported poses, fused by the ego's fusion net), stage 2 (LATE boxes projected with
+their poses, merged with stage 1's by rotated NMS or the ``stage2_merge`` operator of the config).
+
+**Rewards.** The final boxes are scored with the frame's AP at ``reward_iou``, the same reward for
+every live agent (0.0 for agents that joined this step, and for a frame without ground truth:
+``infos["ego"]["reward_defined"]`` is False then). Nobody terminates except by leaving; every
+agent is truncated when the episode's last frame has been acted on.
+
+**Infos.** ``infos["ego"]`` has the frame, the step and, after a step, the per-class AP table of
+the step at 0.3/0.5/0.7, the routes, the alignment, the pose-graph iterations and the timings;
+``infos[a]["truth"]`` the privileged kind of each collaborator (``kind``, ``model``, ``domain``,
+``entity``: the world id it is bound to, ``entity_type``, its true pose); ``env.accumulator`` the
+episode's AP; ``env.last`` the last step's boxes and poses.
+
+**Arguments.** ``hydra_env.parallel_env(preset="latent", pose_noise=0.0, seed=None,
+render_mode=None, config=None, source=None, **overrides)``: ``preset`` picks the agents (see
+:func:`hydra_env.parallel_env`), ``pose_noise`` the paper's sigma on every reported pose, ``seed``
+the first reset, ``render_mode`` ``"rgb_array"`` or ``"human"``, ``config`` a full
+:class:`~hydra_env.config.EnvConfig` instead of preset and overrides (``max_agents``, ``max_boxes``,
+``reward_iou``, ``eval_range``, ``comm_range``, ``episode_length``, ``observe_features``, ...),
+``source`` another :class:`~hydra_env.data.frame.FrameSource` (e.g. a ``DiskDataset``).
+``HydraParallelEnv(config, source, render_mode, seed)`` takes the same directly.
+
+**Validation.** Invalid actions raise ``ValueError`` (naming agent and value) before anything
+changes: an ego action is two ints (a bool such as ``[0, True]`` is refused, not read as 1), a
+route one int. ``reset`` takes ``seed`` (None or an int >= 0) and ``options`` (None or a dict whose
+only key is ``"sequence"``, an int index); anything else raises ``ValueError`` before the env
+changes (the one exception: PettingZoo's API test probes ``options={"options": 1}``, which is
+ignored), and ``step`` before the first ``reset`` raises ``RuntimeError`` saying so.
 
 Nothing returned aliases the env's state: observations and infos are fresh copies every call
 (``features`` too: a writeable ``float32`` copy of the cached map), so a caller may modify them in
@@ -42,7 +85,8 @@ paper's operator.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 from types import MappingProxyType
 from typing import Any
@@ -56,21 +100,21 @@ from hydra_env.collab.alignment import AlignmentResult, ag_pgo, coalign
 from hydra_env.collab.late import late_fusion
 from hydra_env.collab.smoothing import PoseSmoother
 from hydra_env.config import EnvConfig
-from hydra_env.data.frame import FrameSource
+from hydra_env.data.frame import Frame, FrameSource
 from hydra_env.data.synthetic import SyntheticDataset
 from hydra_env.env.churn import Churn
-from hydra_env.env.perception import Perception
+from hydra_env.env.messages import Member, MessageCache
 from hydra_env.env.reward import GroundTruth, StepScore, ground_truth, in_range, score_step
 from hydra_env.env.spaces import (action_space_collaborator, action_space_ego, architecture_index, copy_tree,
                                   observation_space_collaborator, observation_space_ego, pack_detections)
-from hydra_env.env.types import Alignment, Collaborator, Route
+from hydra_env.env.types import EGO, EGO_INDEX, Alignment, Collaborator, Message, Route
 from hydra_env.geometry.transforms import se2_compose, se2_relative, wrap_angle
 from hydra_env.metrics import DetectionAccumulator
 from hydra_env.perception.types import Detections
+from hydra_env.runtime import tune_allocator
 
-__all__ = ["EGO", "RESET_OPTIONS", "HydraParallelEnv", "StepResult"]
+__all__ = ["RESET_OPTIONS", "HydraParallelEnv", "StepResult"]
 
-EGO = "ego"
 RESET_OPTIONS: tuple[str, ...] = ("sequence",)
 """Keys ``reset(options=...)`` accepts (``"sequence"``: the index of the sequence to play)."""
 _SIGNATURE_PROBE = {"options": 1}
@@ -78,6 +122,11 @@ _SIGNATURE_PROBE = {"options": 1}
 calls ``reset(seed=0, options={"options": 1})`` to check that ``reset`` takes options."""
 _CORRECTION_FLOOR = np.diag([1e-4, 1e-4, 1e-6])  # m^2, m^2, rad^2: a solved pose is never treated as exact
 _SMOOTHER_STD_FLOOR = np.array([0.05, 0.05, np.deg2rad(0.05)])  # m, m, rad: floor of a report's std in the filter
+_SMOOTHING_CHOICES = 2
+"""The ego's smoothing flag: 0 off, 1 on."""
+
+Correction = tuple[np.ndarray, np.ndarray]
+"""An aligner's corrected pose (ego frame) of one agent and its ``(3, 3)`` covariance."""
 
 
 @dataclass
@@ -108,21 +157,22 @@ class HydraParallelEnv(ParallelEnv):
 
     def __init__(self, config: EnvConfig | None = None, source: FrameSource | None = None,
                  render_mode: str | None = None, seed: int | None = None) -> None:
+        tune_allocator()  # the detectors' speed-up (hydra_env/runtime.py); once per process
         _check_arguments(config, source, render_mode, seed)
         self.config = config if config is not None else EnvConfig()
         self.render_mode = render_mode
         self.source = source if source is not None else SyntheticDataset(self.config.dataset)
         if source is not None:
             _check_source_sizes(self.config, source)
-        self.perception = Perception(self.source, self.config.ego_model, self.config.cache_entries,
+        self.messages = MessageCache(self.source, self.config.ego_model, self.config.cache_entries,
                                      self.config.zoo_dir, self.config.score_threshold, self.config.cache_mb)
-        ego = self.perception.ego_info
+        ego = self.messages.ego_info
         self.ego_domain = ego.domain
         self._check_domains()  # also fails now on an unknown model
         pool = [f"cav_{i:03d}" for i in range(self.config.max_agents)]
         self.possible_agents = [EGO, *pool]
         self.agents: list[str] = []
-        self.churn = Churn(self.config.churn, self.config.comm_range, pool, ego, self.perception.model_info)
+        self.churn = Churn(self.config.churn, self.config.comm_range, pool, ego, self.messages.model_info)
         self.accumulator = DetectionAccumulator()
         k = self.config.max_boxes
         grid = ego.feature_grid
@@ -136,7 +186,7 @@ class HydraParallelEnv(ParallelEnv):
         self._sequence = 0
         self._start = 0
         self._step = 0
-        self._reported: dict[str, np.ndarray] = {}
+        self._reported: dict[str, np.ndarray] = {}  # agent -> reported world pose of the frame last observed
         self._last_obs: dict[str, Any] = {}
         self._last_truth: dict[str, dict[str, Any]] = {}
         self._smoothers: dict[str, PoseSmoother] = {}
@@ -156,7 +206,7 @@ class HydraParallelEnv(ParallelEnv):
         churn = self.config.churn
         for where, specs in (("churn.initial", churn.initial), ("churn.mix", churn.mix)):
             for spec in specs:
-                domain = spec.domain or self.perception.model_info(spec.model).domain
+                domain = spec.domain or self.messages.model_info(spec.model).domain
                 if domain not in available:
                     how = "its AgentSpec.domain" if spec.domain else "its model's default domain"
                     needs.append((f"{where} {spec.model!r} ({how})", domain))
@@ -169,12 +219,14 @@ class HydraParallelEnv(ParallelEnv):
 
     # -- spaces -----------------------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Space:
+        """The observation space of ``agent`` (``KeyError`` for an id outside ``possible_agents``)."""
         try:
             return self._obs_spaces[agent]
         except KeyError:
             raise KeyError(f"unknown agent {agent!r}; possible agents are 'ego' and cav_000..") from None
 
     def action_space(self, agent: str) -> spaces.Space:
+        """The action space of ``agent`` (``KeyError`` for an id outside ``possible_agents``)."""
         try:
             return self._act_spaces[agent]
         except KeyError:
@@ -188,12 +240,19 @@ class HydraParallelEnv(ParallelEnv):
 
     @property
     def sequence(self) -> int:
+        """Index of the sequence the episode plays."""
         return self._sequence
 
     @property
     def collaborators(self) -> Mapping[str, Collaborator]:
         """The live collaborators (privileged: their true kinds), as a read-only mapping."""
         return MappingProxyType(self.churn.live)
+
+    def collaborator_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Each live collaborator's ``(true, reported)`` pose ``(x, y, yaw)`` in the ego frame at the
+        frame last observed (privileged: the true pose). ``render`` draws them before the first step."""
+        truth = self._truth()
+        return {a: (self._relative_true(a, truth), self._relative_reported(a, truth)) for a in self.churn.live}
 
     def check_reset(self, seed: Any = None, options: Any = None) -> int | None:
         """Validate ``reset``'s arguments without changing anything: ``ValueError`` naming the
@@ -217,80 +276,95 @@ class HydraParallelEnv(ParallelEnv):
         return int(s)
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """Start an episode (see the module docstring); the observations and infos of its first frame."""
         sequence = self.check_reset(seed, options)  # raises before any change
         if seed is not None:
             self._rng = np.random.default_rng(seed)
+        self._sequence = sequence if sequence is not None else self._draw_sequence()
+        self._start = int(self._rng.integers(0, self.source.num_frames - self.config.frames_per_episode + 1))
+        self._step = 0
+        self._clear_episode()
+        truth = self._truth()
+        self.churn.join_initial(truth, self._rng)
+        obs, infos = self._enter_frame(truth)
+        self._was_reset = True
+        return copy_tree(obs), copy_tree(infos)
+
+    def _draw_sequence(self) -> int:
+        """A sequence drawn uniformly from ``config.sequences`` (default: all of the source's)."""
         cfg = self.config
         sequences = cfg.sequences if cfg.sequences is not None else range(self.source.num_sequences)
-        if sequence is not None:
-            self._sequence = sequence
-        else:
-            self._sequence = int(sequences[int(self._rng.integers(len(sequences)))])
-        length = cfg.frames_per_episode
-        self._start = int(self._rng.integers(0, self.source.num_frames - length + 1))
-        self._step = 0
+        return int(sequences[int(self._rng.integers(len(sequences)))])
+
+    def _clear_episode(self) -> None:
+        """Forget the previous episode: its AP, agents, last step and pose filters."""
         self.accumulator.reset()
         self.churn.reset()
         self.last = None
         self._last_truth = {}
         self._smoothers, self._smoothed_at = {}, {}
-        truth = self._truth()
-        self.churn.initial(truth, self._rng)
-        self.agents = [EGO, *self.churn.live]
-        self._draw_reported_poses()
-        obs = self._observe()
-        self._last_obs = obs
-        infos = {a: self._agent_info(a) for a in self.agents}
-        self._was_reset = True
-        return copy_tree(obs), copy_tree(infos)
 
     # -- step -------------------------------------------------------------------------------
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """Act on the frame last observed, score it and observe the next one (module docstring)."""
         if not self._was_reset:
             raise RuntimeError("step() called before the first reset(); call reset() first")
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset()")
         routes, alignment, smoothing = self._parse_actions(actions)  # raises before any change
-        t0 = time.perf_counter()
-        result = self._fuse_and_score(routes, alignment, smoothing)
-        result.timings_ms["step_total"] = (time.perf_counter() - t0) * 1e3
+        truth = self._truth()  # the frame acted on, looked up once and passed down
+        timings: dict[str, float] = {}
+        with _timed(timings, "step_total"):
+            result = self._fuse_and_score(truth, routes, alignment, smoothing, timings)
         self.last = _read_only_result(result)
         acting = list(self.agents)
         rewards = dict.fromkeys(acting, result.score.reward)
         terminations = dict.fromkeys(acting, False)
-        truncations = dict.fromkeys(acting, False)
         ego_info = self._ego_step_info(result)
         if self._step + 1 >= self.config.frames_per_episode:  # the sequence ends: truncation for all
-            truncations = dict.fromkeys(acting, True)
-            obs = {a: self._last_obs[a] for a in acting}
-            infos = {a: self._agent_info(a) for a in acting}
-            infos[EGO].update(ego_info)
-            self.agents = []
-            return copy_tree(obs), rewards, terminations, truncations, copy_tree(infos)
+            return self._end_episode(truth, acting, rewards, terminations, ego_info)
+        return self._next_frame(acting, rewards, terminations, ego_info)
+
+    def _end_episode(self, truth: Frame, acting: list[str], rewards: dict[str, float], terminations: dict[str, bool],
+                     ego_info: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """The last step's returns: every agent truncated, observing the frame it acted on."""
+        truncations = dict.fromkeys(acting, True)
+        obs = {a: self._last_obs[a] for a in acting}
+        infos = {a: self._agent_info(a, truth) for a in acting}
+        infos[EGO].update(ego_info)
+        self.agents = []
+        return copy_tree(obs), rewards, terminations, truncations, copy_tree(infos)
+
+    def _next_frame(self, acting: list[str], rewards: dict[str, float], terminations: dict[str, bool],
+                    ego_info: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """Advance to the next frame: departures, arrivals, then the returns of a step."""
+        truncations = dict.fromkeys(acting, False)
         self._step += 1
-        truth = self._truth()
+        truth = self._truth()  # the next frame
         gone = self.churn.departures(truth, self._step)
         departed_obs = {a: self._last_obs[a] for a in gone}
         departed_info = {a: {"truth": self._last_truth.get(a, {}), "left": True} for a in gone}
         for a in gone:
             self._smoothers.pop(a, None)
             self._smoothed_at.pop(a, None)
-        new = self.churn.arrivals(truth, self._step, self._rng)
-        for a in gone:
             terminations[a] = True
-        for c in new:
+        for c in self.churn.arrivals(truth, self._step, self._rng):
             rewards[c.agent_id] = 0.0
             terminations[c.agent_id] = False
             truncations[c.agent_id] = False
-        self.agents = [EGO, *self.churn.live]
-        self._draw_reported_poses()
-        obs = self._observe()
-        self._last_obs = obs
-        infos = {a: self._agent_info(a) for a in self.agents}
+        obs, infos = self._enter_frame(truth)
         infos[EGO].update(ego_info)
         obs = {**obs, **departed_obs}
         infos.update(departed_info)
         return copy_tree(obs), rewards, terminations, truncations, copy_tree(infos)
+
+    def _enter_frame(self, truth: Frame) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Live agents, reported poses, observations and infos of the frame ``truth`` just entered."""
+        self.agents = [EGO, *self.churn.live]
+        self._draw_reported_poses(truth)
+        self._last_obs = self._observe(truth)
+        infos = {a: self._agent_info(a, truth) for a in self.agents}
+        return self._last_obs, infos
 
     def _parse_actions(self, actions: Mapping[str, Any]) -> tuple[dict[str, Route], Alignment, bool]:
         """Validate the whole action dict; nothing changes before this returns."""
@@ -306,88 +380,114 @@ class HydraParallelEnv(ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"missing actions for live agents {missing}")
-        routes = {a: Route(_discrete(a, actions[a], 3, "route (0 DROP, 1 LATE, 2 INTERMEDIATE)"))
+        routes = {a: Route(_discrete(a, actions[a], len(Route), "route (0 DROP, 1 LATE, 2 INTERMEDIATE)"))
                   for a in self.agents if a != EGO}
         alignment, smoothing = _ego_action(actions[EGO])
         return routes, alignment, bool(smoothing)
 
-    def _fuse_and_score(self, routes: dict[str, Route], alignment: Alignment, smoothing: bool) -> StepResult:
-        """Alignment, stage 1, AG-PGO, smoothing, stage 2 and the score of the current frame."""
-        p, cfg = self.perception, self.config
-        s, t = self._sequence, self.frame_index
-        truth = self._truth()
-        timings: dict[str, float] = {}
-        iterations: dict[str, int] = {}
+    # -- fusion -----------------------------------------------------------------------------
+    def _fuse_and_score(self, truth: Frame, routes: dict[str, Route], alignment: Alignment, smoothing: bool,
+                        timings: dict[str, float]) -> StepResult:
+        """Alignment, stage 1, AG-PGO, smoothing, stage 2 and the score of the frame ``truth``."""
         inter = [a for a, r in routes.items() if r == Route.INTERMEDIATE]
         late = [a for a, r in routes.items() if r == Route.LATE]
-        reported = {a: self._relative_reported(a) for a in routes}
+        reported = {a: self._relative_reported(a, truth) for a in routes}
+        iterations: dict[str, int] = {}
+        corrections = self._align_before_stage1(truth, alignment, inter, late, reported, iterations, timings)
         poses = dict(reported)
-        corrections: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        if alignment == Alignment.COALIGN and inter + late:  # before stage 1: serves both branches
-            t0 = time.perf_counter()
-            members = inter + late
-            ego_boxes = p.message(s, t, 0, p.ego_info.name, self.ego_domain).detections
-            res = coalign(ego_boxes, [(self._message(a).detections, reported[a]) for a in members])
-            corrections.update({a: (res.poses[i], res.covariance[i]) for i, a in enumerate(members) if res.corrected[i]})
-            iterations["coalign"] = res.iterations
-            timings["coalign"] = (time.perf_counter() - t0) * 1e3
-        if alignment == Alignment.AG_PGO and inter and cfg.agpgo_intermediate:  # extension: before stage 1
-            t0 = time.perf_counter()
-            res = self._align_to(p.ego_alone(s, t, self.ego_domain), inter, reported)
-            corrections.update({a: (res.poses[i], res.covariance[i]) for i, a in enumerate(inter) if res.corrected[i]})
-            iterations["ag_pgo_intermediate"] = res.iterations
-            timings["ag_pgo_intermediate"] = (time.perf_counter() - t0) * 1e3
-        for a in inter:  # intermediate agents: CoAlign's (or AG-PGO's) correction, smoothed if asked
-            poses[a] = self._pose_for(a, reported[a], corrections.get(a), smoothing)
-        t0 = time.perf_counter()
-        if inter:
-            members = [(self._entity(a), self.churn.live[a].model, self.churn.live[a].domain) for a in inter]
-            stage1 = p.stage1(s, t, self.ego_domain, members, np.array([poses[a] for a in inter]))
-        else:
-            stage1 = p.ego_alone(s, t, self.ego_domain)
-        timings["stage1"] = (time.perf_counter() - t0) * 1e3
+        poses.update(self._placements(truth, inter, reported, corrections, smoothing))
+        with _timed(timings, "stage1"):
+            stage1 = self._stage1(truth, inter, poses)
         if alignment == Alignment.AG_PGO and late:  # after stage 1: its boxes anchor the late agents
-            t0 = time.perf_counter()
-            res = self._align_to(stage1, late, reported)
-            corrections.update({a: (res.poses[i], res.covariance[i]) for i, a in enumerate(late) if res.corrected[i]})
-            iterations["ag_pgo"] = res.iterations
-            timings["ag_pgo"] = (time.perf_counter() - t0) * 1e3
-        for a in late:
-            poses[a] = self._pose_for(a, reported[a], corrections.get(a), smoothing)
-        for a, r in routes.items():  # dropped agents: keep their filters tracking
-            if r == Route.DROP:
-                self._pose_for(a, reported[a], None, smoothing)
-        t0 = time.perf_counter()
-        late_msgs = [(self._message(a).detections, poses[a]) for a in late]
-        final = late_fusion(stage1, late_msgs, cfg.late_score_threshold, cfg.nms_iou, cfg.stage2_merge)
-        final = final.select(in_range(final.boxes, cfg.eval_range))
-        timings["stage2"] = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
-        gt = self._ground_truth()
-        score = score_step(final, gt, cfg.reward_iou, self.accumulator)
-        timings["score"] = (time.perf_counter() - t0) * 1e3
+            with _timed(timings, "ag_pgo"):
+                res = self._align_to(stage1, truth, late, reported)
+                corrections.update(_corrections(late, res))
+                iterations["ag_pgo"] = res.iterations
+        poses.update(self._placements(truth, late, reported, corrections, smoothing))
+        dropped = [a for a, r in routes.items() if r == Route.DROP]
+        for a in dropped:  # no message placed, but their filters keep tracking
+            self._update_smoother(a, truth, reported[a], None)
+        with _timed(timings, "stage2"):
+            final = self._stage2(truth, stage1, late, poses)
+        with _timed(timings, "score"):
+            gt = self._ground_truth(truth)
+            score = score_step(final, gt, self.config.reward_iou, self.accumulator)
         true = {a: self._relative_true(a, truth) for a in routes}
         return StepResult(stage1, final, gt, score, routes, reported, true, poses, alignment, smoothing, iterations,
                           timings)
 
-    def _align_to(self, anchors: Detections, agents: list[str], reported: dict[str, np.ndarray]) -> AlignmentResult:
+    def _align_before_stage1(self, truth: Frame, alignment: Alignment, inter: list[str], late: list[str],
+                             reported: dict[str, np.ndarray], iterations: dict[str, int],
+                             timings: dict[str, float]) -> dict[str, Correction]:
+        """Corrections found before stage 1: CoAlign of every routed agent to the ego's boxes (it
+        serves both branches), or AG-PGO of the INTERMEDIATE agents (``agpgo_intermediate``)."""
+        s, t = self._sequence, self.frame_index
+        if alignment == Alignment.COALIGN and inter + late:
+            with _timed(timings, "coalign"):
+                members = inter + late
+                ego_boxes = self.messages.ego_message(s, t, self.ego_domain).detections
+                res = coalign(ego_boxes, self._own_boxes(truth, members, reported))
+                iterations["coalign"] = res.iterations
+                return _corrections(members, res)
+        if alignment == Alignment.AG_PGO and inter and self.config.agpgo_intermediate:  # extension
+            with _timed(timings, "ag_pgo_intermediate"):
+                res = self._align_to(self.messages.ego_alone(s, t, self.ego_domain), truth, inter, reported)
+                iterations["ag_pgo_intermediate"] = res.iterations
+                return _corrections(inter, res)
+        return {}
+
+    def _own_boxes(self, truth: Frame, agents: list[str],
+                   reported: dict[str, np.ndarray]) -> list[tuple[Detections, np.ndarray]]:
+        """Each agent's own boxes (its frame) with its reported pose: what the aligners place."""
+        return [(self._message(a, truth).detections, reported[a]) for a in agents]
+
+    def _align_to(self, anchors: Detections, truth: Frame, agents: list[str],
+                  reported: dict[str, np.ndarray]) -> AlignmentResult:
         """AG-PGO of ``agents``' own boxes at their reported poses against fixed ego-frame ``anchors``
         (with each agent's nominal-accuracy prior when ``agpgo_prior``)."""
         prior_std = np.array([self._nominal_std(a) for a in agents]) if self.config.agpgo_prior else None
-        return ag_pgo(anchors, [(self._message(a).detections, reported[a]) for a in agents], prior_std=prior_std)
+        return ag_pgo(anchors, self._own_boxes(truth, agents, reported), prior_std=prior_std)
 
-    def _pose_for(self, agent: str, reported: np.ndarray, correction: tuple[np.ndarray, np.ndarray] | None,
-                  smoothing: bool) -> np.ndarray:
-        """Pose (ego frame) that places ``agent``'s message: the correction if any, else the reported
-        pose; with ``smoothing`` the agent's Kalman filter output. Every live agent's filter steps
-        once per frame (with the reported pose and the correction), whatever the flag, so that
-        switching smoothing on finds a filter that has tracked the agent all along."""
-        ego_pose = self._truth().agent_poses[0]
+    def _stage1(self, truth: Frame, inter: list[str], poses: dict[str, np.ndarray]) -> Detections:
+        """Stage 1: the ego's map fused with the INTERMEDIATE agents' maps at ``poses`` (without
+        any, the ego's own detector)."""
+        s, t = self._sequence, self.frame_index
+        if not inter:
+            return self.messages.ego_alone(s, t, self.ego_domain)
+        members = [self._member(a, truth) for a in inter]
+        return self.messages.stage1(s, t, self.ego_domain, members, np.array([poses[a] for a in inter]))
+
+    def _stage2(self, truth: Frame, stage1: Detections, late: list[str], poses: dict[str, np.ndarray]) -> Detections:
+        """Stage 2: the LATE agents' boxes at ``poses`` merged with stage 1's, kept in ``eval_range``."""
+        cfg = self.config
+        late_msgs = [(self._message(a, truth).detections, poses[a]) for a in late]
+        final = late_fusion(stage1, late_msgs, cfg.late_score_threshold, cfg.nms_iou, cfg.stage2_merge)
+        return final.select(in_range(final.boxes, cfg.eval_range))
+
+    # -- poses ------------------------------------------------------------------------------
+    def _placements(self, truth: Frame, agents: list[str], reported: dict[str, np.ndarray],
+                    corrections: dict[str, Correction], smoothing: bool) -> dict[str, np.ndarray]:
+        """Poses (ego frame) that place ``agents``' messages (:func:`_placement`); each agent's
+        filter steps first with its report and correction."""
+        ego_pose = truth.agent_poses[EGO_INDEX]
+        placed = {}
+        for a in agents:
+            smoothed = self._update_smoother(a, truth, reported[a], corrections.get(a))
+            placed[a] = _placement(ego_pose, reported[a], corrections.get(a), smoothed if smoothing else None)
+        return placed
+
+    def _update_smoother(self, agent: str, truth: Frame, reported: np.ndarray,
+                         correction: Correction | None) -> np.ndarray:
+        """Step ``agent``'s Kalman filter once with this frame's reported pose and correction (ego
+        frame); its world-pose estimate. Every live agent's filter steps once per frame, whatever
+        the smoothing flag, so that switching smoothing on finds a filter that has tracked the agent
+        all along."""
+        ego_pose = truth.agent_poses[EGO_INDEX]
         reported_cov = np.diag(np.maximum(self._nominal_std(agent), _SMOOTHER_STD_FLOOR) ** 2)
         world_reported = se2_compose(ego_pose, reported)
         world_corr = None if correction is None else se2_compose(ego_pose, correction[0])
         corr_cov = None if correction is None else _rotate_cov(correction[1], ego_pose[2]) + _CORRECTION_FLOOR
-        now = float(self._truth().timestamp)
+        now = float(truth.timestamp)
         f = self._smoothers.get(agent)
         if f is None:
             f = self._smoothers[agent] = PoseSmoother(world_reported, reported_cov)
@@ -395,9 +495,7 @@ class HydraParallelEnv(ParallelEnv):
         else:
             smoothed = f.step(world_reported, reported_cov, world_corr, corr_cov, dt=max(now - self._smoothed_at[agent], 0.0))
         self._smoothed_at[agent] = now
-        if smoothing:
-            return se2_relative(ego_pose, smoothed)
-        return reported if correction is None else np.asarray(correction[0], dtype=np.float64)
+        return smoothed
 
     def _nominal_std(self, agent: str) -> np.ndarray:
         """``(x m, y m, yaw rad)`` std the agent's localisation claims for its reported pose: its
@@ -405,76 +503,95 @@ class HydraParallelEnv(ParallelEnv):
         noise = self.churn.live[agent].noise_state.noise
         return np.array([noise.pos_std, noise.pos_std, np.deg2rad(noise.rot_std)])
 
-    # -- observation ------------------------------------------------------------------------
-    def _truth(self):  # noqa: ANN202
-        return self.perception.truth(self._sequence, self.frame_index)
-
-    def _entity(self, agent: str) -> int:
-        return self._truth().agent_index(self.churn.live[agent].entity)
-
-    def _message(self, agent: str):  # noqa: ANN202
-        c = self.churn.live[agent]
-        return self.perception.message(self._sequence, self.frame_index, self._entity(agent), c.model, c.domain)
-
-    def _draw_reported_poses(self) -> None:
-        truth = self._truth()
+    def _draw_reported_poses(self, truth: Frame) -> None:
+        """Every live collaborator's reported world pose of frame ``truth``: true pose + its noise."""
         self._reported = {}
         for a, c in self.churn.live.items():
-            pose = truth.agent_poses[truth.agent_index(c.entity)] + c.noise_state.sample()
+            pose = truth.agent_poses[self._agent_index(a, truth)] + c.noise_state.sample()
             pose[2] = wrap_angle(pose[2])
             self._reported[a] = pose
 
-    def _relative_reported(self, agent: str) -> np.ndarray:
-        return se2_relative(self._truth().agent_poses[0], self._reported[agent])
+    def _relative_reported(self, agent: str, truth: Frame) -> np.ndarray:
+        """``agent``'s reported pose in the ego frame of ``truth``."""
+        return se2_relative(truth.agent_poses[EGO_INDEX], self._reported[agent])
 
-    def _relative_true(self, agent: str, truth) -> np.ndarray:  # noqa: ANN001
-        return se2_relative(truth.agent_poses[0], truth.agent_poses[truth.agent_index(self.churn.live[agent].entity)])
+    def _relative_true(self, agent: str, truth: Frame) -> np.ndarray:
+        """``agent``'s true pose in the ego frame of ``truth``."""
+        return se2_relative(truth.agent_poses[EGO_INDEX], truth.agent_poses[self._agent_index(agent, truth)])
 
-    def _ground_truth(self) -> GroundTruth:
-        p, s, t = self.perception, self._sequence, self.frame_index
-        truth = self._truth()
-        counts = [p.hit_counts(s, t, 0, self.ego_domain)]
-        counts += [p.hit_counts(s, t, self._entity(a), c.domain) for a, c in self.churn.live.items()]
+    # -- observation ------------------------------------------------------------------------
+    def _truth(self) -> Frame:
+        """Objects, agents and true poses of the frame last observed (from the message cache)."""
+        return self.messages.truth(self._sequence, self.frame_index)
+
+    def _agent_index(self, agent: str, truth: Frame) -> int:
+        """Row of ``agent``'s world entity in ``truth``'s agent arrays."""
+        return truth.agent_index(self.churn.live[agent].world_id)
+
+    def _member(self, agent: str, truth: Frame) -> Member:
+        """``(agent index, model, domain)``: how the message cache names ``agent``'s message."""
+        c = self.churn.live[agent]
+        return self._agent_index(agent, truth), c.model, c.domain
+
+    def _message(self, agent: str, truth: Frame) -> Message:
+        """``agent``'s message of the frame last observed."""
+        return self.messages.message(self._sequence, self.frame_index, *self._member(agent, truth))
+
+    def _ground_truth(self, truth: Frame) -> GroundTruth:
+        """GT of the frame: what the ego's and every live collaborator's scans hit, in range."""
+        m, s, t = self.messages, self._sequence, self.frame_index
+        counts = [m.hit_counts(s, t, EGO_INDEX, self.ego_domain)]
+        counts += [m.hit_counts(s, t, self._agent_index(a, truth), c.domain) for a, c in self.churn.live.items()]
         return ground_truth(truth, counts, self.config.eval_range, self.config.min_gt_points)
 
-    def _observe(self) -> dict[str, Any]:
-        p, cfg = self.perception, self.config
-        s, t, k = self._sequence, self.frame_index, cfg.max_boxes
-        ego_msg = p.message(s, t, 0, p.ego_info.name, self.ego_domain)
-        obs: dict[str, Any] = {EGO: {
-            **pack_detections("detections", ego_msg.detections, k),
-            "num_collaborators": len(self.churn.live),
-            "action_mask": (np.ones(3, dtype=np.int8), np.ones(2, dtype=np.int8)),
-        }}
-        for a, c in self.churn.live.items():
-            e = self._entity(a)
-            msg = p.message(s, t, e, c.model, c.domain)
-            o = {
-                **pack_detections("detections", msg.detections, k),
-                **pack_detections("local_detections", p.local_decoding(s, t, e, c.model, c.domain), k),
-                "pose": self._relative_reported(a).astype(np.float32),
-                "architecture": architecture_index(msg.info),
-                "action_mask": np.ones(3, dtype=np.int8),
-            }
-            if cfg.observe_features:  # a read-only view of the cache here; what step/reset return is a copy
-                o["features"] = _read_only(p.adapted(s, t, e, c.model, c.domain).numpy().astype(np.float32, copy=False))
-            obs[a] = o
+    def _observe(self, truth: Frame) -> dict[str, Any]:
+        """Every live agent's observation of frame ``truth`` (views of cached arrays: copy before handing out)."""
+        obs: dict[str, Any] = {EGO: self._ego_observation()}
+        for a in self.churn.live:
+            obs[a] = self._collaborator_observation(a, truth)
         return obs
 
-    def _agent_info(self, agent: str) -> dict[str, Any]:
-        s, t = self._sequence, self.frame_index
+    def _ego_observation(self) -> dict[str, Any]:
+        """The ego's boxes, the number of live collaborators and its action mask (all allowed)."""
+        ego_msg = self.messages.ego_message(self._sequence, self.frame_index, self.ego_domain)
+        return {
+            **pack_detections("detections", ego_msg.detections, self.config.max_boxes),
+            "num_collaborators": len(self.churn.live),
+            "action_mask": (np.ones(len(Alignment), dtype=np.int8), np.ones(_SMOOTHING_CHOICES, dtype=np.int8)),
+        }
+
+    def _collaborator_observation(self, agent: str, truth: Frame) -> dict[str, Any]:
+        """``agent``'s boxes, the ego's local decoding of its map, its reported pose and claimed architecture."""
+        m, cfg = self.messages, self.config
+        s, t, k = self._sequence, self.frame_index, cfg.max_boxes
+        member = self._member(agent, truth)
+        msg = m.message(s, t, *member)
+        o = {
+            **pack_detections("detections", msg.detections, k),
+            **pack_detections("local_detections", m.local_decoding(s, t, *member), k),
+            "pose": self._relative_reported(agent, truth).astype(np.float32),
+            "architecture": architecture_index(msg.info),
+            "action_mask": np.ones(len(Route), dtype=np.int8),
+        }
+        if cfg.observe_features:  # a read-only view of the cache here; what step/reset return is a copy
+            o["features"] = _read_only(m.adapted(s, t, *member).numpy().astype(np.float32, copy=False))
+        return o
+
+    def _agent_info(self, agent: str, truth: Frame) -> dict[str, Any]:
+        """``agent``'s info of frame ``truth``: the ego's frame and step, a collaborator's privileged truth."""
         if agent == EGO:
-            return {"frame": (s, t), "step": self._step, "collaborators": len(self.churn.live)}
+            return {"frame": (self._sequence, self.frame_index), "step": self._step,
+                    "collaborators": len(self.churn.live)}
         c = self.churn.live[agent]
-        truth = self._truth()
-        e = truth.agent_index(c.entity)
-        info = {"kind": c.kind, "model": c.model, "domain": c.domain, "entity": c.entity,
-                "entity_type": str(truth.agent_types[e]), "true_pose": self._relative_true(agent, truth),
-                "true_world_pose": truth.agent_poses[e].copy(), "joined_step": c.joined_step}
+        i = self._agent_index(agent, truth)
+        info = {"kind": c.kind, "model": c.model, "domain": c.domain, "entity": c.world_id,
+                "entity_type": str(truth.agent_types[i]), "true_pose": self._relative_true(agent, truth),
+                "true_world_pose": truth.agent_poses[i].copy(), "joined_step": c.joined_step}
         self._last_truth[agent] = info
         return {"truth": info}
 
     def _ego_step_info(self, r: StepResult) -> dict[str, Any]:
+        """What a step adds to ``infos["ego"]``: AP table, routes, alignment, iterations, timings."""
         return {"ap": r.score.ap, "reward_defined": r.score.defined, "num_gt": len(r.gt.boxes),
                 "routes": {a: route.name for a, route in r.routes.items()}, "alignment": r.alignment.name,
                 "smoothing": r.smoothing, "alignment_iterations": dict(r.iterations),
@@ -482,6 +599,7 @@ class HydraParallelEnv(ParallelEnv):
 
     # -- rendering --------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:
+        """The BEV image of the current frame and last step (``rgb_array``), or shown (``human``)."""
         if self.render_mode is None:
             return None
         from hydra_env.env.render import render_step
@@ -495,11 +613,36 @@ class HydraParallelEnv(ParallelEnv):
         return image
 
     def close(self) -> None:
+        """Close the ``human`` viewer, if open."""
         if self._viewer is not None:
             from hydra_env.env.render import close
 
             close(self._viewer)
             self._viewer = None
+
+
+@contextmanager
+def _timed(timings: dict[str, float], phase: str) -> Iterator[None]:
+    """Add the wall time of the ``with`` body to ``timings[phase]`` (ms): the step's ``timings_ms``."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[phase] = timings.get(phase, 0.0) + (time.perf_counter() - t0) * 1e3
+
+
+def _corrections(agents: list[str], result: AlignmentResult) -> dict[str, Correction]:
+    """The agents an aligner corrected, with their corrected pose and covariance."""
+    return {a: (result.poses[i], result.covariance[i]) for i, a in enumerate(agents) if result.corrected[i]}
+
+
+def _placement(ego_pose: np.ndarray, reported: np.ndarray, correction: Correction | None,
+               smoothed: np.ndarray | None) -> np.ndarray:
+    """Where a message goes (ego frame): the filter's world estimate ``smoothed`` when smoothing,
+    else the correction if any, else the reported pose."""
+    if smoothed is not None:
+        return se2_relative(ego_pose, smoothed)
+    return reported if correction is None else np.asarray(correction[0], dtype=np.float64)
 
 
 def _check_arguments(config: Any, source: Any, render_mode: Any, seed: Any) -> None:
@@ -537,11 +680,12 @@ def _read_only(array: np.ndarray) -> np.ndarray:
 
 
 def _read_only_copy(array: np.ndarray) -> np.ndarray:
+    """A copy of ``array``, flagged not writeable."""
     return _read_only(np.array(array, copy=True))
 
 
 def _read_only_detections(d: Detections) -> Detections:
-    """A read-only copy (the original may be a perception-cache entry)."""
+    """A read-only copy (the original may be a message-cache entry)."""
     return Detections(_read_only_copy(d.boxes), _read_only_copy(d.scores), _read_only_copy(d.labels))
 
 
@@ -589,9 +733,9 @@ def _ego_action(value: Any) -> tuple[Alignment, int]:
         raise ValueError(f"agent 'ego': action must be 2 integers [alignment (0 NONE, 1 COALIGN, 2 AG_PGO), "
                          f"smoothing (0/1)]; got {value!r}")
     a, sm = int(arr[0]), int(arr[1])
-    if not 0 <= a < 3:
-        raise ValueError(f"agent 'ego': alignment {a} out of range [0, 3) (0 NONE, 1 COALIGN, 2 AG_PGO)")
-    if sm not in (0, 1):
+    if not 0 <= a < len(Alignment):
+        raise ValueError(f"agent 'ego': alignment {a} out of range [0, {len(Alignment)}) (0 NONE, 1 COALIGN, 2 AG_PGO)")
+    if not 0 <= sm < _SMOOTHING_CHOICES:
         raise ValueError(f"agent 'ego': smoothing {sm} must be 0 (off) or 1 (on)")
     return Alignment(a), sm
 

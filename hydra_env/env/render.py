@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from hydra_env.data.render import _box_patches
+from hydra_env.data.render import box_patches
 
 __all__ = ["ROUTE_COLORS", "render_step", "show", "close"]
 
@@ -29,14 +29,13 @@ def render_step(env: Any, size_px: int = 640) -> np.ndarray:
     r = env.config.eval_range
     last = env.last
     if last is not None:
-        _box_patches(ax, last.gt.boxes, "#2ca02c", fill=False, z=3, lw=1.4)
-        _box_patches(ax, last.final.boxes, "#d62728", fill=False, z=4, lw=0.9)
+        box_patches(ax, last.gt.boxes, "#2ca02c", fill=False, z=3, lw=1.4)
+        box_patches(ax, last.final.boxes, "#d62728", fill=False, z=4, lw=0.9)
         for agent, route in last.routes.items():
             _draw_agent(ax, last.true[agent], last.reported[agent], ROUTE_COLORS[route.name])
     else:
-        truth = env._truth()
-        for agent in env.churn.live:
-            _draw_agent(ax, env._relative_true(agent, truth), env._relative_reported(agent), ROUTE_COLORS[None])
+        for true, reported in env.collaborator_poses().values():
+            _draw_agent(ax, true, reported, ROUTE_COLORS[None])
     ax.plot([0], [0], marker="*", markersize=16, color="#2ca02c", markeredgecolor="black", zorder=6)
     ax.set_xlim(-r, r)
     ax.set_ylim(-r, r)
@@ -58,6 +57,7 @@ def render_step(env: Any, size_px: int = 640) -> np.ndarray:
 
 
 def _draw_agent(ax: Any, true: np.ndarray, reported: np.ndarray, color: str) -> None:
+    """One agent: its true pose (filled, with a heading arrow), its reported pose (hollow), a line between."""
     ax.plot([true[0]], [true[1]], marker="^", markersize=10, color=color, markeredgecolor="black", zorder=6)
     ax.plot([reported[0]], [reported[1]], marker="^", markersize=10, markerfacecolor="none", markeredgecolor=color,
             zorder=6)
@@ -80,6 +80,7 @@ def show(image: np.ndarray, viewer: Any = None) -> Any:
 
 
 def close(viewer: Any) -> None:
+    """Close the window :func:`show` opened."""
     import matplotlib.pyplot as plt
 
     plt.close(viewer[0])

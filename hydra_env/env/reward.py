@@ -15,12 +15,11 @@ import numpy as np
 
 from hydra_env.data.frame import Frame
 from hydra_env.geometry.transforms import se2_inverse, transform_boxes
-from hydra_env.metrics import DetectionAccumulator
+from hydra_env.env.types import EGO_INDEX
+from hydra_env.metrics import EVAL_IOUS, DetectionAccumulator
 from hydra_env.perception.types import Detections
 
-__all__ = ["EVAL_IOUS", "GroundTruth", "StepScore", "ground_truth", "in_range", "score_step"]
-
-EVAL_IOUS: tuple[float, ...] = (0.3, 0.5, 0.7)
+__all__ = ["GroundTruth", "StepScore", "ground_truth", "in_range", "score_step"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,12 +47,12 @@ def in_range(boxes: np.ndarray, eval_range: float) -> np.ndarray:
 
 
 def ground_truth(truth: Frame, hit_counts: Sequence[np.ndarray], eval_range: float, min_points: int = 1) -> GroundTruth:
-    """GT of ``truth`` (agent 0 the ego) given the hit counts of the ego's and connected agents' scans."""
+    """GT of ``truth`` (agent index 0 the ego) given the hit counts of the ego's and connected agents' scans."""
     seen = np.zeros(truth.num_objects, dtype=bool)
     for counts in hit_counts:
         seen |= np.asarray(counts) >= min_points
-    seen &= truth.object_ids != truth.agent_ids[0]
-    boxes = transform_boxes(truth.object_boxes[seen], se2_inverse(truth.agent_poses[0]))
+    seen &= truth.object_ids != truth.agent_ids[EGO_INDEX]
+    boxes = transform_boxes(truth.object_boxes[seen], se2_inverse(truth.agent_poses[EGO_INDEX]))
     keep = in_range(boxes, eval_range)
     return GroundTruth(boxes[keep], truth.object_labels[seen][keep].astype(np.int64), truth.object_ids[seen][keep])
 

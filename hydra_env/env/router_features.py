@@ -20,6 +20,7 @@ from gymnasium import spaces
 from scipy.optimize import linear_sum_assignment
 
 from hydra_env.env.slots import SlotState
+from hydra_env.env.types import Alignment, Route
 from hydra_env.geometry.iou import bev_iou
 from hydra_env.perception.types import ARCHITECTURES
 
@@ -102,12 +103,17 @@ class RouterObservation:
         """Constants from a :class:`~hydra_env.env.parallel_env.HydraParallelEnv`'s config."""
         return cls(slots, env.config.max_boxes, float(env.config.comm_range))
 
+    def _mask_size(self) -> int:
+        """Length of ``action_mask``: the routes of every slot, then the alignments."""
+        return len(Route) * self.slots + len(Alignment)
+
     def space(self) -> spaces.Dict:
+        """The ``Dict`` space of :meth:`build`'s observations."""
         return spaces.Dict({
             "slots": spaces.Box(0.0, 1.0, (self.slots, len(SLOT_FEATURES)), np.float32),
             "present": spaces.MultiBinary(self.slots),
             "ego": spaces.Box(0.0, 1.0, (len(EGO_FEATURES),), np.float32),
-            "action_mask": spaces.MultiBinary(3 * self.slots + 3),
+            "action_mask": spaces.MultiBinary(self._mask_size()),
         })
 
     def build(self, ego_obs: Mapping[str, Any], collaborators: Mapping[str, Mapping[str, Any]],
@@ -115,10 +121,11 @@ class RouterObservation:
         """The observation of one frame: ``collaborators`` maps live ids to their observations."""
         table = np.zeros((self.slots, len(SLOT_FEATURES)), dtype=np.float32)
         present = np.zeros(self.slots, dtype=np.int8)
-        mask = np.ones(3 * self.slots + 3, dtype=np.int8)
+        mask = np.ones(self._mask_size(), dtype=np.int8)
+        routes = len(Route)
         for i, agent in enumerate(state.occupants):
             if agent is None:
-                mask[3 * i + 1:3 * i + 3] = 0
+                mask[routes * i + 1:routes * (i + 1)] = 0  # an empty slot: only DROP
                 continue
             table[i] = slot_features(collaborators[agent], fresh=state.fresh[i], age=state.age[i],
                                      max_boxes=self.max_boxes, comm_range=self.comm_range)

@@ -12,6 +12,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from hydra_env.env.types import EGO
+
 __all__ = ["SlotAssigner", "SlotState"]
 
 
@@ -52,7 +54,7 @@ class SlotAssigner:
 
     def update(self, live: Sequence[str]) -> SlotState:
         """Assign slots for this frame's live collaborators (in the env's order; ``ego`` is ignored)."""
-        live = [a for a in live if a != "ego"]
+        live = [a for a in live if a != EGO]
         if len(set(live)) != len(live):
             raise ValueError(f"live collaborators must be distinct; got {list(live)}")
         present = set(live)

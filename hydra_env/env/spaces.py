@@ -21,10 +21,12 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from hydra_env import CLASS_NAMES
+from hydra_env.env.types import Alignment, Route
 from hydra_env.perception.types import ARCHITECTURES, Detections, ModelInfo
 
 __all__ = ["action_space_collaborator", "action_space_ego", "copy_tree", "observation_space_collaborator",
-           "observation_space_ego", "pack_detections"]
+           "observation_space_ego", "pack_detections", "unpack_boxes", "unpack_detections"]
 
 _BOX = np.float32
 
@@ -47,9 +49,10 @@ def copy_tree(value: Any) -> Any:
 
 
 def _det_spaces(prefix: str, k: int) -> dict[str, spaces.Space]:
+    """The spaces of ``k`` packed detections under ``prefix`` (see :func:`pack_detections`)."""
     return {
         prefix: spaces.Box(-np.inf, np.inf, (k, 8), _BOX),
-        f"{prefix}_labels": spaces.MultiDiscrete(np.full(k, 3, dtype=np.int64)),
+        f"{prefix}_labels": spaces.MultiDiscrete(np.full(k, len(CLASS_NAMES), dtype=np.int64)),
         f"{prefix}_mask": spaces.MultiBinary(k),
     }
 
@@ -68,13 +71,30 @@ def pack_detections(prefix: str, detections: Detections, k: int) -> dict[str, np
     return {prefix: boxes, f"{prefix}_labels": labels, f"{prefix}_mask": mask}
 
 
+def unpack_boxes(prefix: str, packed: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes ``(K, 7)`` and scores ``(K,)`` (float64, highest score first) of the masked rows that
+    :func:`pack_detections` packed under ``prefix``: what needs no labels reads only these."""
+    mask = np.asarray(packed[f"{prefix}_mask"], dtype=bool)
+    rows = np.asarray(packed[prefix], dtype=np.float64)[mask]
+    return rows[:, :7], rows[:, 7]
+
+
+def unpack_detections(prefix: str, packed: Mapping[str, Any]) -> Detections:
+    """The detections :func:`pack_detections` packed under ``prefix`` (its inverse): the masked rows,
+    highest score first, as float64 boxes and scores and int64 labels."""
+    boxes, scores = unpack_boxes(prefix, packed)
+    mask = np.asarray(packed[f"{prefix}_mask"], dtype=bool)
+    return Detections(boxes, scores, np.asarray(packed[f"{prefix}_labels"], dtype=np.int64)[mask])
+
+
 def observation_space_collaborator(k: int, feature_shape: tuple[int, int, int] | None = None) -> spaces.Dict:
+    """A collaborator's observation (module docstring); ``feature_shape`` adds its adapted feature map."""
     entries: dict[str, spaces.Space] = {
         **_det_spaces("detections", k),
         **_det_spaces("local_detections", k),
         "pose": spaces.Box(-np.inf, np.inf, (3,), _BOX),
         "architecture": spaces.Discrete(len(ARCHITECTURES)),
-        "action_mask": spaces.MultiBinary(3),
+        "action_mask": spaces.MultiBinary(len(Route)),
     }
     if feature_shape is not None:
         entries["features"] = spaces.Box(-np.inf, np.inf, feature_shape, np.float32)
@@ -82,22 +102,24 @@ def observation_space_collaborator(k: int, feature_shape: tuple[int, int, int] |
 
 
 def observation_space_ego(k: int, max_agents: int) -> spaces.Dict:
+    """The ego's observation (module docstring), with up to ``max_agents`` live collaborators."""
     return spaces.Dict({
         **_det_spaces("detections", k),
         "num_collaborators": spaces.Discrete(max_agents + 1),
-        "action_mask": spaces.Tuple((spaces.MultiBinary(3), spaces.MultiBinary(2))),
+        "action_mask": spaces.Tuple((spaces.MultiBinary(len(Alignment)), spaces.MultiBinary(2))),
     })
 
 
 def action_space_collaborator() -> spaces.Discrete:
     """``0 DROP, 1 LATE, 2 INTERMEDIATE``."""
-    return spaces.Discrete(3)
+    return spaces.Discrete(len(Route))
 
 
 def action_space_ego() -> spaces.MultiDiscrete:
     """``[alignment (0 NONE, 1 COALIGN, 2 AG_PGO), smoothing (0 off, 1 on)]``."""
-    return spaces.MultiDiscrete(np.array([3, 2], dtype=np.int64))
+    return spaces.MultiDiscrete(np.array([len(Alignment), 2], dtype=np.int64))
 
 
 def architecture_index(info: ModelInfo) -> int:
+    """The ``architecture`` value of an observation: the index of the claimed architecture."""
     return ARCHITECTURES.index(info.arch)

@@ -9,7 +9,13 @@ import torch
 
 from hydra_env.perception.types import Detections, ModelInfo
 
-__all__ = ["Alignment", "Collaborator", "Message", "Route"]
+__all__ = ["EGO", "EGO_INDEX", "Alignment", "Collaborator", "Message", "Route"]
+
+EGO = "ego"
+"""The ego's agent id (the one definition; ``hydra_env.EGO`` re-exports it)."""
+
+EGO_INDEX = 0
+"""The ego's agent index: its row in every frame's agent arrays (``Frame.agent_ids``, ``agent_poses``)."""
 
 
 class Route(IntEnum):
@@ -42,7 +48,7 @@ class Collaborator:
     """A live collaborator: its id, the world entity it is bound to, its kind and its stay."""
 
     agent_id: str
-    entity: int  # world entity id (a CAV's object id or an RSU id)
+    world_id: int  # id of the world entity it is bound to (a CAV's object id or an RSU id)
     model: str  # zoo name of its detector
     domain: str  # sensor domain of its scans
     kind: str  # E_P, H_P, X_P, X_S or X_V (privileged)

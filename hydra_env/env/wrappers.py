@@ -33,14 +33,16 @@ from pettingzoo import ParallelEnv
 from hydra_env.checks import is_int
 from hydra_env.env.slots import SlotAssigner, SlotState
 from hydra_env.env.spaces import copy_tree
-from hydra_env.env.types import Route
+from hydra_env.env.types import EGO, Route
 
 __all__ = ["FixedSlots", "slot_name"]
 
-EGO = "ego"
+_DROP_ONLY = np.eye(len(Route), dtype=np.int8)[Route.DROP]
+"""The action mask of an empty slot: only DROP."""
 
 
 def slot_name(i: int) -> str:
+    """The agent id of slot ``i``."""
     return f"slot_{i}"
 
 
@@ -51,7 +53,7 @@ def _route(name: str, value: Any) -> int:
     if hasattr(v, "shape") and np.size(v) == 1 and not isinstance(v, np.generic):  # ndarray or tensor
         arr = np.asarray(v.detach().cpu() if hasattr(v, "detach") else v)
         v = arr.reshape(()).item() if np.issubdtype(arr.dtype, np.integer) else value
-    if not is_int(v) or not 0 <= v < 3:
+    if not is_int(v) or not 0 <= v < len(Route):
         raise ValueError(f"{name}: route must be 0 (DROP), 1 (LATE) or 2 (INTERMEDIATE); got {value!r}")
     return int(v)
 
@@ -94,7 +96,7 @@ class FixedSlots(ParallelEnv):
             n = int(np.sum(env.action_space(EGO).nvec))
             ego_space = spaces.Dict({**ego_space.spaces, "action_mask": spaces.MultiBinary(n)})
         self._ego_obs_space = ego_space
-        self._empty = {**_zeros(base), "action_mask": np.array([1, 0, 0], dtype=np.int8),
+        self._empty = {**_zeros(base), "action_mask": _DROP_ONLY.copy(),
                        "active": np.zeros(1, dtype=np.int8), "fresh": np.zeros(1, dtype=np.int8)}
 
     # -- spaces -----------------------------------------------------------------------------

@@ -1,10 +1,10 @@
 """Perception: LiDAR detectors (PointPillars, SECOND, VoxelNet), the shared CenterPoint-style head,
-feature warping / adaptation / pyramid fusion, training and the model zoo.
+feature warping / adaptation / pyramid fusion and the model zoo; their training and evaluation in
+:mod:`hydra_env.perception.training`.
 
-Heavy modules (torch models) are imported from their submodules, e.g.
-``from hydra_env.perception import zoo`` or ``from hydra_env.perception.detector import Detector``.
+Importing this package imports nothing else and changes no process setting: models come from
+their submodules (``from hydra_env.perception import zoo``,
+``from hydra_env.perception.detector import Detector``), plain data such as ``Detections`` from
+:mod:`hydra_env.perception.types`. Call :func:`hydra_env.runtime.tune_allocator` for the faster
+allocator settings (the env, the CLI and the bench do).
 """
-
-from hydra_env.runtime import tune_malloc as _tune_malloc
-
-_tune_malloc()  # freed feature maps stay in the heap: no page faults per forward pass (hydra_env/runtime.py)

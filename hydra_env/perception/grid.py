@@ -10,10 +10,17 @@ size (resolution) and channels.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
-__all__ = ["BEVGrid", "DETECTION_RANGE", "Z_RANGE", "base_frame_points", "crop_to_range"]
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["BEVGrid", "DETECTION_RANGE", "Z_RANGE", "base_frame_points", "crop_to_range", "range_mask"]
+
+Points = TypeVar("Points", np.ndarray, "torch.Tensor")
+"""A point cloud ``(N, >= 3)``: a numpy array or a torch tensor (the crop works on both alike)."""
 
 DETECTION_RANGE: tuple[float, float, float, float] = (-48.0, -48.0, 48.0, 48.0)
 """``x_min, y_min, x_max, y_max`` of every model's input and feature maps (metres, base frame)."""
@@ -105,7 +112,16 @@ def base_frame_points(points: np.ndarray, sensor_height: float) -> np.ndarray:
     return out
 
 
-def crop_to_range(points: np.ndarray, grid: BEVGrid) -> np.ndarray:
-    """Points inside the grid's x/y/z range (the rest no model can see)."""
-    keep = grid.contains_xy(points) & (points[:, 2] >= grid.z_min) & (points[:, 2] < grid.z_max)
-    return points[keep]
+def range_mask(points: Points, grid: BEVGrid) -> Points:
+    """``(N,)`` bool: the points inside the grid's x/y/z range, half-open at the max edges (NaN: out).
+
+    The one bounds rule of every crop: numpy arrays and torch tensors take the same comparisons.
+    """
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    return ((x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max)
+            & (z >= grid.z_min) & (z < grid.z_max))
+
+
+def crop_to_range(points: Points, grid: BEVGrid) -> Points:
+    """The rows of ``points`` inside the grid's x/y/z range (:func:`range_mask`; the rest no model can see)."""
+    return points[range_mask(points, grid)]

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from hydra_env.perception.encoder import BEVEncoder
-from hydra_env.perception.grid import BEVGrid
+from hydra_env.perception.grid import BEVGrid, crop_to_range
 
 __all__ = ["PointPillarsEncoder"]
 
@@ -23,13 +23,6 @@ __all__ = ["PointPillarsEncoder"]
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(cout),
                          nn.ReLU(inplace=True))
-
-
-def points_in_range(points: torch.Tensor, grid: BEVGrid) -> torch.Tensor:
-    """The rows of ``(N, 4)`` points inside the grid's x/y/z range."""
-    keep = ((points[:, 0] >= grid.x_min) & (points[:, 0] < grid.x_max) & (points[:, 1] >= grid.y_min)
-            & (points[:, 1] < grid.y_max) & (points[:, 2] >= grid.z_min) & (points[:, 2] < grid.z_max))
-    return points[keep]
 
 
 class PillarFeatureNet(nn.Module):
@@ -47,7 +40,7 @@ class PillarFeatureNet(nn.Module):
         cells = g.ny * g.nx
         pts, pillar = [], []
         for b, p in enumerate(points):
-            p = points_in_range(p.float(), g)
+            p = crop_to_range(p.float(), g)
             ix = ((p[:, 0] - g.x_min) / g.cell).long().clamp_(0, g.nx - 1)
             iy = ((p[:, 1] - g.y_min) / g.cell).long().clamp_(0, g.ny - 1)
             pts.append(p)

@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hydra_env.perception.grid import BEVGrid
+from hydra_env.perception.grid import BEVGrid, crop_to_range
 
 __all__ = [
     "ConvBNReLU2d",
@@ -53,7 +53,6 @@ __all__ = [
     "block_conv_transpose2d",
     "bn_scale_shift",
     "conv_output_shape",
-    "crop_mask",
     "dense_weight",
     "release_scratch_memory",
     "sparse_conv3d",
@@ -611,13 +610,6 @@ class ConvBNReLU2d(nn.Module):
 # Voxelisation
 
 
-def crop_mask(points: Tensor, grid: BEVGrid) -> Tensor:
-    """``(N,)`` bool: points inside the grid's x/y/z range (as :func:`grid.crop_to_range`; NaN -> out)."""
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    return ((x >= grid.x_min) & (x < grid.x_max) & (y >= grid.y_min) & (y < grid.y_max)
-            & (z >= grid.z_min) & (z < grid.z_max))
-
-
 @dataclass(frozen=True)
 class Voxels:
     """A voxelised batch: cropped ``points`` ``(M, 4)`` of all clouds, ``point_voxel`` ``(M,)`` row of
@@ -658,7 +650,7 @@ def voxelize(points: Sequence[Tensor], grid: BEVGrid) -> Voxels:
         if p.ndim != 2 or p.shape[1] != 4:
             raise ValueError(f"point cloud {b} must have shape (N, 4); got {tuple(p.shape)}")
         p = p.to(torch.float32)
-        p = p[crop_mask(p, grid)]
+        p = crop_to_range(p, grid)
         kept.append(p)
         batch.append(torch.full((len(p),), b, dtype=torch.int64))
     if not kept:

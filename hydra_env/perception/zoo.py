@@ -5,7 +5,8 @@
 reproduces all). A card records architecture, domain, seed, grid, the training command, the
 validation AP per class and two digests. Never pickle: weights are plain tensors.
 
-What a load trusts (issue 13), each fault a :class:`ZooError` naming the file:
+What a load trusts (a zoo folder may be user-supplied, ``$HYDRA_ENV_ZOO``), each fault a
+:class:`ZooError` naming the file:
 
 * **Names are names**: ``[A-Za-z0-9][A-Za-z0-9._-]*``, at most 128 characters, no ``..``
   (:func:`check_model_name`): no path separators, no absolute paths, nothing outside the zoo folder.
@@ -44,6 +45,7 @@ import torch
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
+from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.types import ModelInfo
 
@@ -281,16 +283,14 @@ def card(name: str, root: str | os.PathLike[str] | None = None) -> ModelCard:
     return _parse_card(raw, name, card_path)
 
 
-def _build(meta: ModelCard, path: Path) -> torch.nn.Module:
+def _build(meta: ModelCard, path: Path) -> Detector | CollaborativeModel:
     """The (untrained) model the card describes: a Detector, or a CollaborativeModel with the
     card's fusion options; the card's grid, channels and voxel size must be the encoder's."""
     name = meta.info.name
     try:
         detector = Detector(meta.info)
-        model: torch.nn.Module = detector
+        model: Detector | CollaborativeModel = detector
         if meta.collaborative is not None:
-            from hydra_env.perception.collaborative import CollaborativeModel
-
             model = CollaborativeModel(detector, _fusion_options(meta.collaborative))
     except (TypeError, ValueError) as exc:
         raise ZooError(f"model card of {name!r} describes no buildable model ({exc}): {path}") from None
@@ -315,7 +315,8 @@ def _file_key(key: str) -> str:
     return key.removeprefix("detector.")
 
 
-def _verify(name: str, raw: dict[str, Any], card_path: Path, base: Path) -> tuple[ModelCard, torch.nn.Module]:
+def _verify(name: str, raw: dict[str, Any], card_path: Path,
+            base: Path) -> tuple[ModelCard, Detector | CollaborativeModel]:
     """Card and loaded model (eval mode) of card ``raw`` of ``name``, after every check of the
     module docstring (card fields, name, card digest, weights digest, shapes, finite values)."""
     meta = _parse_card(raw, name, card_path)
@@ -336,7 +337,7 @@ def _verify(name: str, raw: dict[str, Any], card_path: Path, base: Path) -> tupl
     return meta, model.eval()
 
 
-def _verified_model(name: str, base: Path) -> tuple[ModelCard, torch.nn.Module]:
+def _verified_model(name: str, base: Path) -> tuple[ModelCard, Detector | CollaborativeModel]:
     """Card and loaded model of zoo model ``name`` in folder ``base`` (:func:`_verify`)."""
     raw, card_path = _read_card(name, base)
     return _verify(name, raw, card_path, base)
@@ -345,14 +346,14 @@ def _verified_model(name: str, base: Path) -> tuple[ModelCard, torch.nn.Module]:
 def load(name: str, root: str | os.PathLike[str] | None = None) -> Detector:
     """The trained detector ``name`` in eval mode (the detector of a collaborative model's file)."""
     _, model = _verified_model(name, zoo_root(root))
-    return getattr(model, "detector", model)
+    return model.detector if isinstance(model, CollaborativeModel) else model
 
 
-def load_collaborative(name: str = "pp-d0-s0", root: str | os.PathLike[str] | None = None) -> Any:
-    """The ego's :class:`~hydra_env.perception.collaborative.CollaborativeModel` (detector + fusion)."""
+def load_collaborative(name: str = "pp-d0-s0", root: str | os.PathLike[str] | None = None) -> CollaborativeModel:
+    """The ego's :class:`~hydra_env.perception.collaborative.CollaborativeModel` (detector + fusion) in eval mode."""
     base = zoo_root(root)
     meta, model = _verified_model(name, base)
-    if meta.collaborative is None:
+    if meta.collaborative is None or not isinstance(model, CollaborativeModel):
         raise ZooError(f"zoo model {name!r} ships no fusion net (train it with `hydra-env train --collaborative`): "
                        f"{_paths(name, base)[1]}")
     return model
@@ -363,11 +364,10 @@ def _json_normal(data: Any) -> Any:
     return json.loads(json.dumps(data))
 
 
-def _collaborative_meta(model: Any, collaborative: dict[str, Any] | None) -> dict[str, Any] | None:
+def _collaborative_meta(model: Detector | CollaborativeModel,
+                        collaborative: dict[str, Any] | None) -> dict[str, Any] | None:
     """The card's ``collaborative`` entry: for a CollaborativeModel it records the model's own
     ``fusion_options`` (so any options load back into the same architecture)."""
-    from hydra_env.perception.collaborative import CollaborativeModel
-
     if not isinstance(model, CollaborativeModel):
         if collaborative is not None:
             raise ValueError(f"zoo.save: collaborative metadata given for {type(model).__name__} "
@@ -402,7 +402,7 @@ def _write_card(card_path: Path, payload: dict[str, Any]) -> None:
     write_atomic(card_path, json.dumps(payload, indent=1).encode("utf-8"))
 
 
-def save(model: Any, validation_ap: dict[str, Any], training_command: str,
+def save(model: Detector | CollaborativeModel, validation_ap: dict[str, Any], training_command: str,
          root: str | os.PathLike[str] | None = None, collaborative: dict[str, Any] | None = None) -> ModelCard:
     """Write a Detector (or a CollaborativeModel, with ``collaborative`` metadata; its
     ``fusion_options`` are recorded from the model) as ``<name>.safetensors`` + ``<name>.json``

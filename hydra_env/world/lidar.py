@@ -40,7 +40,6 @@ __all__ = [
     "LidarSpec",
     "boxes_to_sensor_frame",
     "cast_scan",
-    "ray_directions",
 ]
 
 GROUND_ID: int = -1
@@ -235,27 +234,6 @@ class LidarScan:
         """``(N, 3)`` float32 view of the point coordinates (sensor frame)."""
         return self.points[:, :3]
 
-    def points_per_id(self, ids: np.ndarray | Sequence[int]) -> np.ndarray:
-        """Number of returns that hit each of ``ids`` (same shape as ``ids``, int64).
-
-        For visibility and ground-truth rules (an object counts when hit by at least
-        ``min_gt_points``). Ids absent from the scan count 0; ``-1`` counts ground returns.
-        Vectorised: one ``np.unique`` over the hits plus a ``searchsorted`` lookup.
-        """
-        query = np.asarray(ids, dtype=np.int64)
-        uniq, counts = np.unique(self.hit_ids, return_counts=True)
-        if uniq.size == 0:
-            return np.zeros(query.shape, dtype=np.int64)
-        pos = np.clip(np.searchsorted(uniq, query), 0, uniq.size - 1)
-        return np.where(uniq[pos] == query, counts[pos], 0).astype(np.int64)
-
-    def world_xyz(self, sensor_pose: np.ndarray | Sequence[float]) -> np.ndarray:
-        """``(N, 3)`` float64 point coordinates in the world frame, given the scan's sensor pose."""
-        x, y, z, yaw = _as_pose(sensor_pose)
-        c, s = math.cos(yaw), math.sin(yaw)
-        p = self.points[:, :3].astype(np.float64)
-        return np.stack([x + c * p[:, 0] - s * p[:, 1], y + s * p[:, 0] + c * p[:, 1], z + p[:, 2]], 1)
-
 
 # --------------------------------------------------------------------------------------------------
 # Inputs
@@ -318,14 +296,6 @@ def _make_ray_table(channels: int, down_deg: float, up_deg: float, steps: int,
 @lru_cache(maxsize=32)
 def _ray_table_cached(channels: int, down_deg: float, up_deg: float, steps: int) -> tuple[np.ndarray, ...]:
     return _make_ray_table(channels, down_deg, up_deg, steps, 0.0)
-
-
-def ray_directions(spec: LidarSpec, azimuth_offset: float = 0.0) -> np.ndarray:
-    """Unit ray directions in the sensor frame, ``(channels * azimuth_steps, 3)``, ray index
-    ``channel * azimuth_steps + column`` (the order of :class:`LidarScan` points)."""
-    ce, se, ca, sa = _ray_table(spec, float(azimuth_offset))
-    return np.stack([np.outer(ce, ca).ravel(), np.outer(ce, sa).ravel(),
-                     np.repeat(se, spec.azimuth_steps)], axis=1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -439,22 +409,35 @@ def _box_windows(spec: LidarSpec, sb: np.ndarray, offset: float, cull: bool) -> 
     return i_lo, i_n, j_lo, j_n
 
 
-def _box_hits(spec: LidarSpec, sb: np.ndarray, offset: float, cull: bool) -> _Hits:
-    """All ray-box intersections inside the boxes' culling windows (``sb`` in the sensor frame).
+@dataclass(frozen=True)
+class _Rows:
+    """Candidate rows of :func:`_box_hits`: one per (box, channel) whose z slab is entered in front
+    of the sensor, each a run of ``length`` azimuth columns from ``j0``; slab bounds in the box frame."""
 
-    Candidates are organised in *rows*: one per (box, channel) of a box's window, each a run of
-    consecutive azimuth columns (wrapping at ``azimuth_steps``). Per row, the z slab (which does
-    not depend on azimuth) and the yaw / elevation products are computed once; per pair only the
-    x / y slabs remain. Pairs are processed in blocks of whole rows (about ``_PAIR_CHUNK`` pairs)
-    in preallocated buffers (``out=``, see :class:`_Workspace`).
-    """
-    steps = spec.azimuth_steps
-    ce, se, ca, sa = _ray_table(spec, offset)
+    box: np.ndarray
+    ch: np.ndarray
+    dz: np.ndarray  # sin of the channel's elevation (z of the unit ray)
+    zmin: np.ndarray  # ray distances where the z slab is entered ...
+    zmax: np.ndarray  # ... and left
+    length: np.ndarray
+    c: np.ndarray  # cos(elevation) * cos(box yaw)
+    s: np.ndarray  # cos(elevation) * sin(box yaw)
+    lox: np.ndarray
+    hix: np.ndarray
+    loy: np.ndarray
+    hiy: np.ndarray
+    j0: np.ndarray
+
+
+def _hit_rows(spec: LidarSpec, sb: np.ndarray, offset: float, cull: bool, ce: np.ndarray,
+              se: np.ndarray) -> _Rows | None:
+    """The live candidate rows of the boxes ``sb`` (sensor frame; ``ce`` / ``se`` the cos / sin of
+    the elevations); None when there are none."""
     i_lo, i_n, j_lo, j_n = _box_windows(spec, sb, offset, cull)
     i_n = np.where(j_n > 0, i_n, 0)
     n_rows = int(i_n.sum())
     if n_rows == 0:
-        return _Hits.empty()
+        return None
 
     # Per box: the sensor origin o in box-local coordinates; slab k is [-h_k - o_k, h_k - o_k].
     cyaw, syaw = np.cos(sb[:, 6]), np.sin(sb[:, 6])
@@ -475,87 +458,105 @@ def _box_hits(spec: LidarSpec, sb: np.ndarray, offset: float, cull: bool) -> _Hi
     # Keep rows whose z slab is entered at all in front of the sensor.
     live = np.flatnonzero((row_zmin <= row_zmax) & (row_zmin < np.inf) & (row_zmax > HIT_EPS))
     if live.size == 0:
+        return None
+    row_box, row_ch = row_box[live], row_ch[live]
+    return _Rows(
+        box=row_box, ch=row_ch, dz=dz[live], zmin=row_zmin[live], zmax=row_zmax[live], length=j_n[row_box],
+        # ray (horizontal part) rotated into the box frame: ux = c cos(a) + s sin(a), uy = c sin(a) - s cos(a)
+        c=ce[row_ch] * cyaw[row_box], s=ce[row_ch] * syaw[row_box],
+        lox=-hx[row_box] - ox[row_box], hix=hx[row_box] - ox[row_box],
+        loy=-hy[row_box] - oy[row_box], hiy=hy[row_box] - oy[row_box],
+        j0=j_lo[row_box],
+    )
+
+
+def _box_hits(spec: LidarSpec, sb: np.ndarray, offset: float, cull: bool) -> _Hits:
+    """All ray-box intersections inside the boxes' culling windows (``sb`` in the sensor frame).
+
+    Candidates are organised in *rows* (:class:`_Rows`): one per (box, channel) of a box's window,
+    each a run of consecutive azimuth columns (wrapping at ``azimuth_steps``). Per row, the z slab
+    (which does not depend on azimuth) and the yaw / elevation products are computed once; per
+    pair only the x / y slabs remain. Pairs are processed in blocks of whole rows (about
+    ``_PAIR_CHUNK`` pairs) in preallocated buffers (``out=``, see :class:`_Workspace`).
+    """
+    ce, se, ca, sa = _ray_table(spec, offset)
+    rows = _hit_rows(spec, sb, offset, cull, ce, se)
+    if rows is None:
         return _Hits.empty()
-    row_box, row_ch, dz = row_box[live], row_ch[live], dz[live]
-    row_zmin, row_zmax = row_zmin[live], row_zmax[live]
-    row_len = j_n[row_box]
-    row_c = ce[row_ch] * cyaw[row_box]  # ray (horizontal part) rotated into the box frame:
-    row_s = ce[row_ch] * syaw[row_box]  # ux = c cos(a) + s sin(a), uy = c sin(a) - s cos(a)
-    row_lox, row_hix = -hx[row_box] - ox[row_box], hx[row_box] - ox[row_box]
-    row_loy, row_hiy = -hy[row_box] - oy[row_box], hy[row_box] - oy[row_box]
-    row_j0 = j_lo[row_box]
-
     # Blocks of whole rows with at most about _PAIR_CHUNK pairs each (a row has <= steps pairs).
-    cum = np.cumsum(row_len)
+    cum = np.cumsum(rows.length)
     cuts = np.searchsorted(cum, np.arange(_PAIR_CHUNK, int(cum[-1]), _PAIR_CHUNK), side="right")
-    edges = np.unique(np.concatenate([[0], cuts, [live.size]]))
-
-    ws = _WS
-    out_ray, out_t, out_box, out_cos = [], [], [], []
+    edges = np.unique(np.concatenate([[0], cuts, [rows.box.size]]))
+    found: list[_Hits] = []
     with np.errstate(divide="ignore", invalid="ignore"):
         for a, b in zip(edges[:-1].tolist(), edges[1:].tolist()):
-            lens = row_len[a:b]
-            total = int(lens.sum())
-            starts = np.cumsum(lens) - lens
-            # pr: position (within this block) of each pair's row.
-            pr = ws.get("pr", total, np.int64)
-            pr.fill(0)
-            pr[starts[1:]] = 1
-            np.cumsum(pr, out=pr)
-            # Azimuth column of each pair: j0 + (k - start), wrapped.
-            col = ws.get("col", total, np.int64)
-            np.take(row_j0[a:b] - starts, pr, out=col, mode="clip")
-            col += ws.arange(total)
-            np.remainder(col, steps, out=col)
-
-            def gather(name: str, row_values: np.ndarray) -> np.ndarray:
-                return np.take(row_values[a:b], pr, out=ws.get(name, total), mode="clip")
-
-            cos_a = np.take(ca, col, out=ws.get("f0", total), mode="clip")
-            sin_a = np.take(sa, col, out=ws.get("f1", total), mode="clip")
-            rc, rs = gather("f2", row_c), gather("f3", row_s)
-            tmp = ws.get("f4", total)
-            ux = np.multiply(rc, cos_a, out=ws.get("ux", total))
-            ux += np.multiply(rs, sin_a, out=tmp)
-            uy = np.multiply(rc, sin_a, out=ws.get("uy", total))
-            uy -= np.multiply(rs, cos_a, out=tmp)
-            inv_x = np.divide(1.0, ux, out=rc)
-            inv_y = np.divide(1.0, uy, out=rs)
-            x1, x2 = gather("x1", row_lox), gather("x2", row_hix)
-            y1, y2 = gather("y1", row_loy), gather("y2", row_hiy)
-            x1 *= inv_x
-            x2 *= inv_x
-            y1 *= inv_y
-            y2 *= inv_y
-            txmin = np.minimum(x1, x2, out=cos_a)
-            tymin = np.minimum(y1, y2, out=sin_a)
-            tfar = np.maximum(x1, x2, out=x2)
-            np.minimum(tfar, np.maximum(y1, y2, out=y2), out=tfar)
-            np.minimum(tfar, gather("x1", row_zmax), out=tfar)
-            tnear = np.maximum(txmin, tymin, out=tmp)
-            np.maximum(tnear, gather("y1", row_zmin), out=tnear)
-            ok = np.less_equal(tnear, tfar, out=ws.get("m0", total, np.bool_))
-            ok &= np.greater(tnear, HIT_EPS, out=ws.get("m1", total, np.bool_))
-            hit = np.flatnonzero(ok)
-            if hit.size == 0:
-                continue
-            hr = pr[hit] + a  # live-row index of each hit
-            ez = row_zmin[hr]
-            ex, ey = txmin[hit], tymin[hit]
-            # Incidence on the entry face: the axis whose slab is entered last.
-            cos_inc = np.where(ex >= ey, ux[hit], uy[hit])
-            cos_inc = np.where(np.maximum(ex, ey, out=ex) >= ez, cos_inc, dz[hr])
-            np.abs(cos_inc, out=cos_inc)
-            out_ray.append(row_ch[hr] * steps + col[hit])
-            out_t.append(tnear[hit])
-            out_box.append(row_box[hr])
-            out_cos.append(cos_inc)
-    if not out_t:
+            block = _block_hits(rows, a, b, ca, sa, spec.azimuth_steps)
+            if block is not None:
+                found.append(block)
+    if not found:
         return _Hits.empty()
-    if len(out_t) == 1:
-        return _Hits(out_ray[0], out_t[0], out_box[0], out_cos[0])
-    return _Hits(np.concatenate(out_ray), np.concatenate(out_t), np.concatenate(out_box),
-                 np.concatenate(out_cos))
+    if len(found) == 1:
+        return found[0]
+    return _Hits(np.concatenate([h.ray for h in found]), np.concatenate([h.t for h in found]),
+                 np.concatenate([h.box for h in found]), np.concatenate([h.cos_inc for h in found]))
+
+
+def _block_hits(rows: _Rows, a: int, b: int, ca: np.ndarray, sa: np.ndarray, steps: int) -> _Hits | None:
+    """Slab tests of every (ray, box) pair of rows ``a:b``; the hits, or None when there are none."""
+    ws = _WS
+    lens = rows.length[a:b]
+    total = int(lens.sum())
+    starts = np.cumsum(lens) - lens
+    # pr: position (within this block) of each pair's row.
+    pr = ws.get("pr", total, np.int64)
+    pr.fill(0)
+    pr[starts[1:]] = 1
+    np.cumsum(pr, out=pr)
+    # Azimuth column of each pair: j0 + (k - start), wrapped.
+    col = ws.get("col", total, np.int64)
+    np.take(rows.j0[a:b] - starts, pr, out=col, mode="clip")
+    col += ws.arange(total)
+    np.remainder(col, steps, out=col)
+
+    def gather(name: str, row_values: np.ndarray) -> np.ndarray:
+        return np.take(row_values[a:b], pr, out=ws.get(name, total), mode="clip")
+
+    cos_a = np.take(ca, col, out=ws.get("f0", total), mode="clip")
+    sin_a = np.take(sa, col, out=ws.get("f1", total), mode="clip")
+    rc, rs = gather("f2", rows.c), gather("f3", rows.s)
+    tmp = ws.get("f4", total)
+    ux = np.multiply(rc, cos_a, out=ws.get("ux", total))
+    ux += np.multiply(rs, sin_a, out=tmp)
+    uy = np.multiply(rc, sin_a, out=ws.get("uy", total))
+    uy -= np.multiply(rs, cos_a, out=tmp)
+    inv_x = np.divide(1.0, ux, out=rc)
+    inv_y = np.divide(1.0, uy, out=rs)
+    x1, x2 = gather("x1", rows.lox), gather("x2", rows.hix)
+    y1, y2 = gather("y1", rows.loy), gather("y2", rows.hiy)
+    x1 *= inv_x
+    x2 *= inv_x
+    y1 *= inv_y
+    y2 *= inv_y
+    txmin = np.minimum(x1, x2, out=cos_a)
+    tymin = np.minimum(y1, y2, out=sin_a)
+    tfar = np.maximum(x1, x2, out=x2)
+    np.minimum(tfar, np.maximum(y1, y2, out=y2), out=tfar)
+    np.minimum(tfar, gather("x1", rows.zmax), out=tfar)
+    tnear = np.maximum(txmin, tymin, out=tmp)
+    np.maximum(tnear, gather("y1", rows.zmin), out=tnear)
+    ok = np.less_equal(tnear, tfar, out=ws.get("m0", total, np.bool_))
+    ok &= np.greater(tnear, HIT_EPS, out=ws.get("m1", total, np.bool_))
+    hit = np.flatnonzero(ok)
+    if hit.size == 0:
+        return None
+    hr = pr[hit] + a  # live-row index of each hit
+    ez = rows.zmin[hr]
+    ex, ey = txmin[hit], tymin[hit]
+    # Incidence on the entry face: the axis whose slab is entered last.
+    cos_inc = np.where(ex >= ey, ux[hit], uy[hit])
+    cos_inc = np.where(np.maximum(ex, ey, out=ex) >= ez, cos_inc, rows.dz[hr])
+    np.abs(cos_inc, out=cos_inc)
+    return _Hits(rows.ch[hr] * steps + col[hit], tnear[hit], rows.box[hr], cos_inc)
 
 
 def cast_scan(
@@ -599,6 +600,36 @@ def cast_scan(
     noise`` clipped to [0, 1].
     """
     _, _, height, _ = _as_pose(sensor_pose)
+    world, ids, refl, excl = _cast_inputs(boxes, box_ids, reflectivity, exclude_ids)
+    offset = float(rng.uniform(0.0, spec.azimuth_step)) if spec.azimuth_jitter else 0.0
+    keep = np.flatnonzero(~np.isin(ids, excl)) if excl.size else np.arange(world.shape[0])
+    ids, refl = ids[keep], refl[keep]
+    hits = _box_hits(spec, boxes_to_sensor_frame(world[keep], sensor_pose), offset, cull)
+    tables = _ray_table(spec, offset)
+    se = tables[1]
+    t_ray, src, win = _nearest_returns(spec, hits, height, se)
+    rays = _returned_rays(spec, t_ray, rng)
+    n = rays.size
+    ws = _WS
+    t_true = np.take(t_ray, rays, out=ws.get("t_true", n))
+    who = np.take(src, rays, out=ws.get("who", n, np.int64))
+    on_box = np.flatnonzero(who >= 0)
+    box_win = win[who[on_box]]
+    hit_ids = np.full(n, GROUND_ID, dtype=np.int64)
+    hit_ids[on_box] = ids[hits.box[box_win]]
+    ch, col = np.divmod(rays, spec.azimuth_steps, out=(ws.get("ch", n, np.int64), ws.get("col_out", n, np.int64)))
+    cos_inc = np.abs(np.take(se, ch, out=ws.get("cos", n)), out=ws.get("cos", n))
+    cos_inc[on_box] = hits.cos_inc[box_win]
+    r_ray = ws.get("refl", n)
+    r_ray.fill(GROUND_REFLECTIVITY)
+    r_ray[on_box] = refl[hits.box[box_win]]
+    points = _scan_points(spec, rng, tables, t_true, ch, col, cos_inc, r_ray)
+    return LidarScan(points=points, hit_ids=hit_ids)
+
+
+def _cast_inputs(boxes: np.ndarray, box_ids: np.ndarray | Sequence[int], reflectivity: np.ndarray | None,
+                 exclude_ids: np.ndarray | Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Checked ``boxes`` ``(M, 7)``, ids ``(M,)`` int64, reflectivity ``(M,)`` and excluded ids of :func:`cast_scan`."""
     world = _as_boxes(boxes)
     m = world.shape[0]
     ids = np.asarray(box_ids)
@@ -615,16 +646,15 @@ def cast_scan(
         refl = np.asarray(reflectivity, dtype=np.float64)
         if refl.shape != (m,) or not np.all((refl >= 0.0) & (refl <= 1.0)):
             raise ValueError(f"reflectivity must be ({m},) values in [0, 1]")
-    excl = np.asarray(exclude_ids, dtype=np.int64).ravel()
+    return world, ids, refl, np.asarray(exclude_ids, dtype=np.int64).ravel()
 
-    offset = float(rng.uniform(0.0, spec.azimuth_step)) if spec.azimuth_jitter else 0.0
-    keep = np.flatnonzero(~np.isin(ids, excl)) if excl.size else np.arange(m)
-    ids, refl = ids[keep], refl[keep]
-    hits = _box_hits(spec, boxes_to_sensor_frame(world[keep], sensor_pose), offset, cull)
-    ce, se, ca, sa = _ray_table(spec, offset)
+
+def _nearest_returns(spec: LidarSpec, hits: _Hits, height: float,
+                     se: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per ray: range of the nearest return (box or ground; ``se`` the sin of the elevations), and
+    which box hit won (index into the returned ``win``, the winning entries of ``hits``) or -1."""
     n_rays, steps = spec.num_rays, spec.azimuth_steps
     ws = _WS
-
     # Nearest box hit per ray; ties go to the lowest box position (deterministic).
     best_t = ws.get("best_t", n_rays)
     best_t.fill(np.inf)
@@ -640,35 +670,38 @@ def cast_scan(
     w_ray = hits.ray[win]
     nearer = hits.t[win] <= t_ground[w_ray // steps]
     w_ray, win = w_ray[nearer], win[nearer]
-
-    # Per ray: range, and which box won (index into `win`) or -1 for the ground.
     t_ray = ws.get("t_ray", n_rays)
     t_ray.reshape(spec.channels, steps)[:] = t_ground[:, None]
     t_ray[w_ray] = hits.t[win]
     src = ws.get("src", n_rays, np.int64)
     src.fill(-1)
     src[w_ray] = np.arange(w_ray.size)
+    return t_ray, src, win
+
+
+def _returned_rays(spec: LidarSpec, t_ray: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Indices of the rays whose return is within range and survives dropout."""
+    ws = _WS
+    n_rays = spec.num_rays
     valid = np.greater_equal(t_ray, spec.min_range, out=ws.get("valid", n_rays, np.bool_))
     valid &= np.less_equal(t_ray, spec.max_range, out=ws.get("valid2", n_rays, np.bool_))
     rays = np.flatnonzero(valid)
     if spec.dropout > 0.0:
         u = rng.random(out=ws.get("u", rays.size))
         rays = rays[u >= spec.dropout]
-    n = rays.size
+    return rays
 
-    t_true = np.take(t_ray, rays, out=ws.get("t_true", n))
-    who = np.take(src, rays, out=ws.get("who", n, np.int64))
-    on_box = np.flatnonzero(who >= 0)
-    box_win = win[who[on_box]]
-    hit_ids = np.full(n, GROUND_ID, dtype=np.int64)
-    hit_ids[on_box] = ids[hits.box[box_win]]
-    ch, col = np.divmod(rays, steps, out=(ws.get("ch", n, np.int64), ws.get("col_out", n, np.int64)))
-    cos_inc = np.abs(np.take(se, ch, out=ws.get("cos", n)), out=ws.get("cos", n))
-    cos_inc[on_box] = hits.cos_inc[box_win]
-    r_ray = ws.get("refl", n)
-    r_ray.fill(GROUND_REFLECTIVITY)
-    r_ray[on_box] = refl[hits.box[box_win]]
 
+def _scan_points(spec: LidarSpec, rng: np.random.Generator, tables: tuple[np.ndarray, ...], t_true: np.ndarray,
+                 ch: np.ndarray, col: np.ndarray, cos_inc: np.ndarray, r_ray: np.ndarray) -> np.ndarray:
+    """``(n, 4)`` float32 points of the returns: noisy range along the ray, and intensity.
+
+    ``cos_inc`` and ``r_ray`` (|cos| of the incidence angle and reflectivity per return) are
+    workspace buffers, overwritten here; ``tables`` is :func:`_ray_table`'s.
+    """
+    ce, se, ca, sa = tables
+    ws = _WS
+    n = t_true.size
     points = np.empty((n, 4), dtype=np.float32)
     t_meas = t_true
     if spec.range_noise_std > 0.0:
@@ -694,4 +727,4 @@ def cast_scan(
     points[:, 0] = np.multiply(horiz, np.take(ca, col, out=inten), out=inten)
     points[:, 1] = np.multiply(horiz, np.take(sa, col, out=inten), out=inten)
     points[:, 2] = np.multiply(t_meas, np.take(se, ch, out=inten), out=inten)
-    return LidarScan(points=points, hit_ids=hit_ids)
+    return points

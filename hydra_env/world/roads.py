@@ -35,17 +35,20 @@ Geometry conventions at a junction: arms ``0..3`` point east, north, west, south
 in arm coordinates ``(along, lateral)`` a point is ``along * u + lateral * n`` with ``u`` the arm's
 outward direction and ``n`` its left normal. Approach lanes lie at ``lateral > 0``, exit lanes at
 ``lateral < 0``. Per arm, outward from the junction box: curb return (radius ``corner_radius``),
-0.5 m, crosswalk band (``crosswalk_width``), 1.5 m, stop line.
+0.5 m, crosswalk band (``crosswalk_width``), 1.5 m, stop line. :class:`JunctionGeometry` holds
+these distances per arm, and the points, corners and movements derived from them, for the
+builders of :func:`build_junction`.
 
 :func:`sample_layout` draws a layout of a given kind from :class:`LayoutParams`;
 :func:`sample_scenery` dresses it with static clutter boxes (buildings, walls, poles, trees,
-bushes, bus shelters) that return LiDAR points but are not ground truth.
+bushes, bus shelters) that return LiDAR points but are not ground truth, with densities from
+:class:`SceneryParams` and sizes from its :class:`ScenerySizes`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
 import numpy as np
@@ -55,6 +58,7 @@ __all__ = [
     "BUILDING",
     "CLUTTER_KIND_NAMES",
     "Connector",
+    "JunctionGeometry",
     "LAYOUT_KINDS",
     "Lane",
     "LayoutParams",
@@ -66,6 +70,7 @@ __all__ = [
     "SHELTER",
     "Scenery",
     "SceneryParams",
+    "ScenerySizes",
     "TURNS",
     "VEGETATION",
     "WALL",
@@ -104,9 +109,14 @@ CROSSWALK_SUBLANE_OFFSET = 0.6
 """Offset of the two crosswalk walking sub-lanes from the band's centre line."""
 PARKING_CLEARANCE = 6.0
 """No parking within this distance beyond a stop line (or either side of a mid-block crosswalk)."""
+RSU_CURB_OFFSET = 0.6
+"""Distance of an RSU mast from the curb, on the sidewalk (at a corner: inside the curb return)."""
 RIGHT_TURN_CLEARANCE = 1.5
 """Minimum distance of a right-turn path from the curb (half the widest car plus 0.45 m; the
 corners of a box on a right turn swing outwards, away from the curb)."""
+
+Range = tuple[float, float]
+"""A ``(lo, hi)`` range a size is drawn from uniformly."""
 
 _ARM_U = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
 
@@ -663,6 +673,194 @@ def build_straight(
     return b.finish("straight", params, np.zeros((0, 2)), groups, np.zeros((0, 3)))
 
 
+@dataclass(frozen=True, eq=False)
+class JunctionGeometry:
+    """Where the parts of a junction lie, per arm ``0..3`` (``ARM_NAMES``), so builders share one source.
+
+    Per arm ``a``: ``lanes[a]`` lanes per direction, ``half_width[a]`` the half width of its road
+    (parking strips included), and distances along the arm from the centre: ``box_edge[a]`` (edge
+    of the junction box), ``band_start[a]`` / ``band_end[a]`` (the crosswalk band) and
+    ``stop_line[a]``. Corner ``c`` lies between arms ``c`` and ``c + 1``; a point of arm ``a`` at
+    ``(along, lateral)`` is :meth:`point`. Build with :meth:`create`.
+    """
+
+    lane_width: float
+    sidewalk_width: float
+    corner_radius: float
+    crosswalk_width: float
+    parking_width: float
+    half_extent: float
+    half_length: float
+    missing_arm: int | None
+    axis_half_width: tuple[float, float]
+    """Half widths of the east-west and of the north-south road."""
+    present: tuple[bool, ...]
+    lanes: tuple[int, ...]
+    parking: tuple[bool, ...]
+    half_width: tuple[float, ...]
+    box_edge: tuple[float, ...]
+    band_start: tuple[float, ...]
+    band_end: tuple[float, ...]
+    stop_line: tuple[float, ...]
+    signal_groups: tuple[str, ...]
+
+    @classmethod
+    def create(cls, *, lanes_ew: int, lanes_ns: int, half_extent: float, half_length: float, lane_width: float,
+               sidewalk_width: float, corner_radius: float, crosswalk_width: float, parking_ew: bool,
+               parking_ns: bool, parking_width: float, missing_arm: int | None) -> JunctionGeometry:
+        """Validate the arguments of :func:`build_junction` and lay out every arm."""
+        if corner_radius <= sidewalk_width:
+            raise ValueError(f"corner_radius ({corner_radius}) must exceed sidewalk_width ({sidewalk_width})")
+        lanes_axis = (int(lanes_ew), int(lanes_ns))
+        axis_half_width = (lanes_axis[0] * lane_width + (parking_width if parking_ew else 0.0),
+                           lanes_axis[1] * lane_width + (parking_width if parking_ns else 0.0))
+        if missing_arm is not None and lanes_axis[missing_arm % 2] > lanes_axis[(missing_arm + 1) % 2]:
+            raise ValueError("a T-junction's stem may not have more lanes than its through road")
+        box_edge = tuple(axis_half_width[(a + 1) % 2] for a in range(4))
+        band_start = tuple(box_edge[a] + corner_radius + CROSSWALK_SETBACK for a in range(4))
+        band_end = tuple(band_start[a] + crosswalk_width for a in range(4))
+        if missing_arm is None:
+            groups = ("ns_through", "ns_left", "ew_through", "ew_left", "pedestrian")
+        else:
+            groups = ("t_through", "t_left", "t_stem", "pedestrian")
+        return cls(
+            lane_width=lane_width, sidewalk_width=sidewalk_width, corner_radius=corner_radius,
+            crosswalk_width=crosswalk_width, parking_width=parking_width, half_extent=half_extent,
+            half_length=half_length, missing_arm=missing_arm, axis_half_width=axis_half_width,
+            present=tuple(a != missing_arm for a in range(4)),
+            lanes=tuple(lanes_axis[a % 2] for a in range(4)),
+            parking=tuple((parking_ew, parking_ns)[a % 2] for a in range(4)),
+            half_width=tuple(axis_half_width[a % 2] for a in range(4)),
+            box_edge=box_edge, band_start=band_start, band_end=band_end,
+            stop_line=tuple(band_end[a] + STOP_LINE_SETBACK for a in range(4)),
+            signal_groups=groups,
+        )
+
+    # -- arms and points -------------------------------------------------------------------------
+    @property
+    def arms(self) -> list[int]:
+        """Indices of the arms that exist (all four, or three at a T)."""
+        return [a for a in range(4) if self.present[a]]
+
+    @staticmethod
+    def direction(arm: int) -> np.ndarray:
+        """Unit vector pointing out of the junction along ``arm``."""
+        return _ARM_U[arm]
+
+    @staticmethod
+    def normal(arm: int) -> np.ndarray:
+        """Left normal of :meth:`direction` (towards the arm's approach lanes)."""
+        return _rot90(_ARM_U[arm])
+
+    def point(self, arm: int, along: float, lateral: float) -> np.ndarray:
+        """World point at ``along`` metres out along ``arm`` and ``lateral`` metres to its left."""
+        return along * self.direction(arm) + lateral * self.normal(arm)
+
+    def lane_offset(self, index: int) -> float:
+        """Lateral distance of the centre line of lane ``index`` from the road's centre line."""
+        return (index + 0.5) * self.lane_width
+
+    # -- corners -------------------------------------------------------------------------------
+    def corner_present(self, corner: int) -> bool:
+        """Whether both arms of ``corner`` exist (else it faces the missing arm of a T)."""
+        return self.present[corner] and self.present[(corner + 1) % 4]
+
+    def corner_point(self, corner: int) -> np.ndarray:
+        """The corner of the junction box at ``corner``."""
+        return self.box_edge[corner] * self.direction(corner) + self.half_width[corner] * self.normal(corner)
+
+    def corner_centre(self, corner: int) -> np.ndarray:
+        """Centre of the curb return (the quarter circle of ``corner_radius``) at ``corner``."""
+        return self.corner_point(corner) + self.corner_radius * (self.direction(corner) +
+                                                                 self.direction((corner + 1) % 4))
+
+    def corner_start_angle(self, corner: int) -> float:
+        """Polar angle, about :meth:`corner_centre`, where the curb return of ``corner`` starts."""
+        start = self.corner_point(corner) + self.corner_radius * self.direction(corner) - self.corner_centre(corner)
+        return math.atan2(start[1], start[0])
+
+    def curb_points(self, corner: int) -> np.ndarray:
+        """Dense points on the curb around ``corner`` (straight curbs, then the return arc)."""
+        next_arm = (corner + 1) % 4
+        s = np.arange(0.0, 30.0, 0.25)
+        line1 = (self.box_edge[corner] + self.corner_radius + s)[:, None] * self.direction(corner) + \
+            self.half_width[corner] * self.normal(corner)
+        line2 = (self.box_edge[next_arm] + self.corner_radius + s)[:, None] * self.direction(next_arm) - \
+            self.half_width[next_arm] * self.normal(next_arm)
+        arc, _ = _arc(self.corner_centre(corner), self.corner_radius, self.corner_start_angle(corner),
+                      -math.pi / 2, 0.25)
+        return np.concatenate([line1, arc, line2])
+
+    # -- movements -----------------------------------------------------------------------------
+    def signal_group(self, arm: int, turn: str) -> int:
+        """Index of the signal phase that lets a vehicle from ``arm`` make ``turn``."""
+        groups, missing = self.signal_groups, self.missing_arm
+        if missing is None:
+            axis = "ew" if arm % 2 == 0 else "ns"
+            return groups.index(f"{axis}_left" if turn == "left" else f"{axis}_through")
+        if arm == (missing + 2) % 4:  # the stem
+            return groups.index("t_stem")
+        return groups.index("t_left" if (arm == (missing + 3) % 4 and turn == "left") else "t_through")
+
+    @property
+    def pedestrian_group(self) -> int:
+        """Index of the exclusive pedestrian phase."""
+        return self.signal_groups.index("pedestrian")
+
+    def movements(self, arm: int, lane: int) -> list[tuple[str, int, int]]:
+        """(turn, exit arm, exit lane) available from approach lane ``lane`` of ``arm``."""
+        straight, left, right = (arm + 2) % 4, (arm + 3) % 4, (arm + 1) % 4
+        n = self.lanes
+        out: list[tuple[str, int, int]] = []
+        if self.present[straight]:
+            out.append(("straight", straight, lane))
+            if lane == 0 and self.present[left]:
+                out.append(("left", left, 0))
+            if lane == n[arm] - 1 and self.present[right]:
+                out.append(("right", right, n[right] - 1))
+        else:  # stem of a T: split the lanes between left and right turns
+            n_left = (n[arm] + 1) // 2
+            if n[arm] == 1 or lane < n_left:
+                out.append(("left", left, lane))
+            if n[arm] == 1 or lane >= n_left:
+                out.append(("right", right, n[right] - n[arm] + lane))
+        return out
+
+    def entry_exit(self, arm: int, lane: int, exit_arm: int,
+                   exit_lane: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Entry point and heading at the stop line, exit point and heading, of one movement."""
+        lw = self.lane_width
+        return (self.point(arm, self.stop_line[arm], (lane + 0.5) * lw), -self.direction(arm),
+                self.point(exit_arm, self.stop_line[exit_arm], -(exit_lane + 0.5) * lw), self.direction(exit_arm))
+
+    def inner_turn_radius(self, arm: int, turn: str) -> float:
+        """Radius for the innermost turning lane of ``arm`` (the other lanes nest concentrically).
+
+        Left turns take the largest radius that fits; right turns the largest that keeps
+        ``RIGHT_TURN_CLEARANCE`` from the curb of the corner they hug (else the clearest).
+        """
+        lane = 0 if turn == "left" else self.lanes[arm] - 1
+        options = [m for m in self.movements(arm, lane) if m[0] == turn]
+        if not options:  # the stem's inner right lane is its last lane
+            return math.nan
+        _, exit_arm, exit_lane = options[0]
+        entry, h_in, exit_, h_out = self.entry_exit(arm, lane, exit_arm, exit_lane)
+        _, t_in, t_out, _ = _turn_corner(entry, h_in, exit_, h_out)
+        r_max = min(t_in, t_out) - 0.3
+        if turn == "left":
+            return r_max
+        curb = self.curb_points(arm)  # right turns from arm a hug corner a
+        best_r, best_clear = r_max, -math.inf
+        for r in np.arange(r_max, 3.0, -0.25):
+            pts = turn_path(entry, h_in, exit_, h_out, float(r), step=1.0).points
+            clear = float(np.sqrt(((pts[:, None, :] - curb[None]) ** 2).sum(-1)).min())
+            if clear >= RIGHT_TURN_CLEARANCE:
+                return float(r)
+            if clear > best_clear:
+                best_r, best_clear = float(r), clear
+        return best_r
+
+
 def build_junction(
     *,
     lanes_ew: int,
@@ -681,218 +879,163 @@ def build_junction(
     """A signalised 4-way intersection of an east-west and a north-south road (``lanes_*`` lanes per
     direction), or a T-junction when ``missing_arm`` (0..3) is given; the stem of a T is the arm
     opposite the missing one and may not have more lanes than the through road."""
-    lw, sw, rc, cw, pw = lane_width, sidewalk_width, corner_radius, crosswalk_width, parking_width
-    L, E = half_length, half_extent
-    if rc <= sw:
-        raise ValueError(f"corner_radius ({rc}) must exceed sidewalk_width ({sw})")
-    n_axis = (int(lanes_ew), int(lanes_ns))
-    w_axis = (n_axis[0] * lw + (pw if parking_ew else 0.0), n_axis[1] * lw + (pw if parking_ns else 0.0))
-    park_axis = (parking_ew, parking_ns)
-    present = tuple(a != missing_arm for a in range(4))
-    if missing_arm is not None and n_axis[missing_arm % 2] > n_axis[(missing_arm + 1) % 2]:
-        raise ValueError("a T-junction's stem may not have more lanes than its through road")
-    arms = [a for a in range(4) if present[a]]
-    U = [_ARM_U[a] for a in range(4)]
-    N = [_rot90(_ARM_U[a]) for a in range(4)]
-    n = [n_axis[a % 2] for a in range(4)]
-    W = [w_axis[a % 2] for a in range(4)]  # half width of arm a's road
-    D = [w_axis[(a + 1) % 2] for a in range(4)]  # distance from the centre to the box edge along arm a
-    b0 = [D[a] + rc + CROSSWALK_SETBACK for a in range(4)]
-    b1 = [b0[a] + cw for a in range(4)]
-    bs = [b1[a] + STOP_LINE_SETBACK for a in range(4)]
-    # signal phases (conflict-free sets of movements); a connector's signal group is its phase
-    if missing_arm is None:
-        groups = ("ns_through", "ns_left", "ew_through", "ew_left", "pedestrian")
-    else:
-        groups = ("t_through", "t_left", "t_stem", "pedestrian")
-        stem, left_arm = (missing_arm + 2) % 4, (missing_arm + 3) % 4
-
-    def phase(a: int, turn: str) -> int:
-        if missing_arm is None:
-            axis = "ew" if a % 2 == 0 else "ns"
-            return groups.index(f"{axis}_left" if turn == "left" else f"{axis}_through")
-        if a == stem:
-            return groups.index("t_stem")
-        return groups.index("t_left" if (a == left_arm and turn == "left") else "t_through")
-
-    ped_group = groups.index("pedestrian")
-
-    def P(a: int, along: float, lat: float) -> np.ndarray:
-        return along * U[a] + lat * N[a]
-
+    geo = JunctionGeometry.create(
+        lanes_ew=lanes_ew, lanes_ns=lanes_ns, half_extent=half_extent, half_length=half_length,
+        lane_width=lane_width, sidewalk_width=sidewalk_width, corner_radius=corner_radius,
+        crosswalk_width=crosswalk_width, parking_ew=parking_ew, parking_ns=parking_ns, parking_width=parking_width,
+        missing_arm=missing_arm)
     bld = _Builder()
-    # lanes
-    in_lane: dict[tuple[int, int], int] = {}
-    out_lane: dict[tuple[int, int], int] = {}
-    for a in arms:
-        for k in range(n[a]):
-            lat = (k + 0.5) * lw
-            in_lane[a, k] = bld.lane(np.array([P(a, L, lat), P(a, bs[a], lat)]), arm=a, index=k, inbound=True,
-                                     width=lw, stop_s=L - bs[a])
-            out_lane[a, k] = bld.lane(np.array([P(a, bs[a], -lat), P(a, L, -lat)]), arm=a, index=k,
-                                      inbound=False, width=lw)
+    _add_junction_lanes_and_connectors(bld, geo)
+    junction_box = _add_junction_surfaces(bld, geo)
+    rsu_sites = _add_corners(bld, geo)
+    _add_arm_sidewalks(bld, geo)
+    if missing_arm is not None:
+        rsu_sites.append(_add_through_sidewalk(bld, geo))
+    _add_crosswalk_walkways(bld, geo)
+    _add_arm_markings(bld, geo)
+    params = dict(half_extent=half_extent, half_length=half_length, lane_width=lane_width,
+                  sidewalk_width=sidewalk_width, corner_radius=corner_radius, crosswalk_width=crosswalk_width)
+    kind = "intersection" if missing_arm is None else "t_junction"
+    return bld.finish(kind, params, junction_box, geo.signal_groups, np.array(rsu_sites, dtype=np.float64))
 
-    # corners: P0 box corner, C curb-return centre (corner c between arms c and c+1)
-    corner_ok = [present[c] and present[(c + 1) % 4] for c in range(4)]
-    corner_p0 = [D[c] * U[c] + W[c] * N[c] for c in range(4)]
-    corner_c = [corner_p0[c] + rc * (U[c] + U[(c + 1) % 4]) for c in range(4)]
 
-    def curb_points(c: int) -> np.ndarray:
-        """Dense points on the curb around corner c (straight curbs, then the return arc)."""
-        a1, a2 = (c + 1) % 4, c
-        s = np.arange(0.0, 30.0, 0.25)
-        line1 = (D[c] + rc + s)[:, None] * U[c] + W[c] * N[c]
-        line2 = (D[a1] + rc + s)[:, None] * U[a1] - W[a1] * N[a1]
-        start = corner_p0[c] + rc * U[a2] - corner_c[c]
-        arc, _ = _arc(corner_c[c], rc, math.atan2(start[1], start[0]), -math.pi / 2, 0.25)
-        return np.concatenate([line1, arc, line2])
-
-    # connectors
-    def movements(a: int, k: int) -> list[tuple[str, int, int]]:
-        """(turn, exit arm, exit lane) available from approach lane k of arm a."""
-        straight, left, right = (a + 2) % 4, (a + 3) % 4, (a + 1) % 4
-        out: list[tuple[str, int, int]] = []
-        if present[straight]:
-            out.append(("straight", straight, k))
-            if k == 0 and present[left]:
-                out.append(("left", left, 0))
-            if k == n[a] - 1 and present[right]:
-                out.append(("right", right, n[right] - 1))
-        else:  # stem of a T: split the lanes between left and right turns
-            n_left = (n[a] + 1) // 2
-            if n[a] == 1 or k < n_left:
-                out.append(("left", left, k))
-            if n[a] == 1 or k >= n_left:
-                out.append(("right", right, n[right] - n[a] + k))
-        return out
-
-    def entry_exit(a: int, k: int, b_: int, kk: int):
-        return P(a, bs[a], (k + 0.5) * lw), -U[a], P(b_, bs[b_], -(kk + 0.5) * lw), U[b_]
-
-    def base_radius(a: int, turn: str) -> float:
-        """Radius for the innermost turning lane of approach a (others nest concentrically)."""
-        k = 0 if turn == "left" else n[a] - 1
-        mv = [m for m in movements(a, k) if m[0] == turn]
-        if not mv:  # the stem's inner right lane is its last lane
-            return math.nan
-        _, b_, kk = mv[0]
-        e, hi, x, ho = entry_exit(a, k, b_, kk)
-        _, t_in, t_out, _ = _turn_corner(e, hi, x, ho)
-        r_max = min(t_in, t_out) - 0.3
-        if turn == "left":
-            return r_max
-        curb = curb_points(a)  # right turns from arm a hug corner a
-        best_r, best_clear = r_max, -math.inf
-        for r in np.arange(r_max, 3.0, -0.25):
-            pts = turn_path(e, hi, x, ho, float(r), step=1.0).points
-            clear = float(np.sqrt(((pts[:, None, :] - curb[None]) ** 2).sum(-1)).min())
-            if clear >= RIGHT_TURN_CLEARANCE:
-                return float(r)
-            if clear > best_clear:
-                best_r, best_clear = float(r), clear
-        return best_r
-
-    for a in arms:
-        radii = {t: base_radius(a, t) for t in ("left", "right")}
-        for k in range(n[a]):
-            for turn, b_, kk in movements(a, k):
-                e, hi, x, ho = entry_exit(a, k, b_, kk)
+def _add_junction_lanes_and_connectors(bld: _Builder, geo: JunctionGeometry) -> None:
+    """Approach and exit lanes of every arm, then the connectors that join them across the box."""
+    lw, length = geo.lane_width, geo.half_length
+    approach: dict[tuple[int, int], int] = {}
+    exit_: dict[tuple[int, int], int] = {}
+    for a in geo.arms:
+        stop = geo.stop_line[a]
+        for k in range(geo.lanes[a]):
+            lat = geo.lane_offset(k)
+            approach[a, k] = bld.lane(np.array([geo.point(a, length, lat), geo.point(a, stop, lat)]), arm=a,
+                                      index=k, inbound=True, width=lw, stop_s=length - stop)
+            exit_[a, k] = bld.lane(np.array([geo.point(a, stop, -lat), geo.point(a, length, -lat)]), arm=a,
+                                   index=k, inbound=False, width=lw)
+    for a in geo.arms:
+        radii = {t: geo.inner_turn_radius(a, t) for t in ("left", "right")}
+        for k in range(geo.lanes[a]):
+            for turn, exit_arm, exit_lane in geo.movements(a, k):
                 if turn == "straight":
                     r = 0.0
                 elif turn == "left":
                     r = radii["left"] + k * lw
                 else:
-                    r = radii["right"] + (n[a] - 1 - k) * lw
-                bld.connectors.append(Connector(id=len(bld.connectors), path=turn_path(e, hi, x, ho, r),
-                                                from_lane=in_lane[a, k], to_lane=out_lane[b_, kk], turn=turn,
-                                                signal_group=phase(a, turn)))
+                    r = radii["right"] + (geo.lanes[a] - 1 - k) * lw
+                path = turn_path(*geo.entry_exit(a, k, exit_arm, exit_lane), r)
+                bld.connectors.append(Connector(id=len(bld.connectors), path=path, from_lane=approach[a, k],
+                                                to_lane=exit_[exit_arm, exit_lane], turn=turn,
+                                                signal_group=geo.signal_group(a, turn)))
 
-    # surfaces
-    wns, wew = w_axis[1], w_axis[0]
-    box = _frozen([[-wns, -wew], [wns, -wew], [wns, wew], [-wns, wew]])
+
+def _add_junction_surfaces(bld: _Builder, geo: JunctionGeometry) -> np.ndarray:
+    """The junction box, the road and crosswalk band of every arm; returns the box polygon."""
+    half_ns, half_ew = geo.axis_half_width[1], geo.axis_half_width[0]
+    box = _frozen([[-half_ns, -half_ew], [half_ns, -half_ew], [half_ns, half_ew], [-half_ns, half_ew]])
     bld.road.append(box)
-    for a in arms:
-        bld.road.append(_rect(U[a], N[a], D[a], L, -W[a], W[a]))
-        bld.crosswalk.append(_rect(U[a], N[a], b0[a], b1[a], -W[a], W[a]))
-    rsu: list[list[float]] = []
+    for a in geo.arms:
+        u, n, w = geo.direction(a), geo.normal(a), geo.half_width[a]
+        bld.road.append(_rect(u, n, geo.box_edge[a], geo.half_length, -w, w))
+        bld.crosswalk.append(_rect(u, n, geo.band_start[a], geo.band_end[a], -w, w))
+    return box  # the fillets of the curb returns are separate road polygons
+
+
+def _add_corners(bld: _Builder, geo: JunctionGeometry) -> list[list[float]]:
+    """Road fillet and sidewalk quarter annulus of every curb return; returns their RSU sites."""
+    rc, sw = geo.corner_radius, geo.sidewalk_width
+    sites: list[list[float]] = []
     for c in range(4):
-        if not corner_ok[c]:
+        if not geo.corner_present(c):
             continue
-        p0, cc = corner_p0[c], corner_c[c]
-        start = p0 + rc * U[c] - cc
-        outer, th = _arc(cc, rc, math.atan2(start[1], start[0]), -math.pi / 2)
-        inner = cc + (rc - sw) * np.stack([np.cos(th), np.sin(th)], axis=-1)
-        bld.road.append(_frozen(np.concatenate([p0[None], outer])))
+        corner, centre = geo.corner_point(c), geo.corner_centre(c)
+        outer, th = _arc(centre, rc, geo.corner_start_angle(c), -math.pi / 2)
+        inner = centre + (rc - sw) * np.stack([np.cos(th), np.sin(th)], axis=-1)
+        bld.road.append(_frozen(np.concatenate([corner[None], outer])))
         bld.sidewalk.append(_frozen(np.concatenate([outer, inner[::-1]])))
-        d = (p0 - cc) / np.linalg.norm(p0 - cc)
-        site = cc + (rc - 0.6) * d
-        rsu.append([site[0], site[1], math.atan2(-site[1], -site[0])])
-    junction = box  # the fillets of the curb returns are separate road polygons
+        towards_corner = (corner - centre) / np.linalg.norm(corner - centre)
+        site = centre + (rc - RSU_CURB_OFFSET) * towards_corner
+        sites.append([site[0], site[1], math.atan2(-site[1], -site[0])])
+    return sites
 
-    # per-arm sidewalks, walkways, scenery lines, parking, markings
-    for a in arms:
+
+def _add_arm_sidewalks(bld: _Builder, geo: JunctionGeometry) -> None:
+    """Sidewalk strips along both curbs of every arm, their walkways, frontages and furniture lines."""
+    rc, sw, length, extent = geo.corner_radius, geo.sidewalk_width, geo.half_length, geo.half_extent
+    for a in geo.arms:
+        w = geo.half_width[a]
         for side in (1.0, -1.0):
-            c = a if side > 0 else (a + 3) % 4
-            if not corner_ok[c]:
-                continue  # faces the missing arm of a T: the through strip below covers it
-            u, nn = U[a], N[a] * side
-            a_lo = D[a] + rc
-            bld.sidewalk.append(_rect(u, nn, a_lo, L, W[a], W[a] + sw))
+            if not geo.corner_present(a if side > 0 else (a + 3) % 4):
+                continue  # faces the missing arm of a T: the through strip covers it
+            u, nn = geo.direction(a), geo.normal(a) * side
+            a_lo = geo.box_edge[a] + rc
+            bld.sidewalk.append(_rect(u, nn, a_lo, length, w, w + sw))
             for j, off in enumerate(PED_LANE_OFFSETS):
-                p_in, p_out = (b1[a] + 1.0) * u + (W[a] + off) * nn, L * u + (W[a] + off) * nn
+                p_in, p_out = (geo.band_end[a] + 1.0) * u + (w + off) * nn, length * u + (w + off) * nn
                 bld.walkway(*((p_in, p_out) if j == 0 else (p_out, p_in)), "sidewalk")  # outward, inward
-            bld.roadside(bld.frontages, a_lo * u + (W[a] + sw) * nn, E * u + (W[a] + sw) * nn, nn, [])
+            bld.roadside(bld.frontages, a_lo * u + (w + sw) * nn, extent * u + (w + sw) * nn, nn, [])
             f0 = a_lo + 0.5
-            bld.roadside(bld.furniture, f0 * u + (W[a] + FURNITURE_OFFSET) * nn, E * u + (W[a] + FURNITURE_OFFSET) * nn,
-                         nn, [(b0[a] - 1.5 - f0, b1[a] + 1.5 - f0)])
-    if missing_arm is not None:
-        m = missing_arm
-        ut, um = U[(m + 3) % 4], U[m]  # along the through road (towards arm m-1), towards the missing arm
-        curb = D[m]
-        bld.sidewalk.append(_rect(ut, um, -L, L, curb, curb + sw))
-        band_e = (b0[(m + 3) % 4], b1[(m + 3) % 4])  # crosswalk of arm m-1 along +ut
-        band_w = (-b1[(m + 1) % 4], -b0[(m + 1) % 4])  # crosswalk of arm m+1 along -ut
-        for a0, a1 in _split_interval(-L, L, [(band_w[0] - 1.0, band_w[1] + 1.0), (band_e[0] - 1.0, band_e[1] + 1.0)]):
-            for j, off in enumerate(PED_LANE_OFFSETS):
-                pa, pb = a0 * ut + (curb + off) * um, a1 * ut + (curb + off) * um
-                bld.walkway(*((pa, pb) if j == 0 else (pb, pa)), "sidewalk")
-        bld.roadside(bld.frontages, -E * ut + (curb + sw) * um, E * ut + (curb + sw) * um, um, [])
-        excl = [(band_w[0] - 1.5 + E, band_w[1] + 1.5 + E), (band_e[0] - 1.5 + E, band_e[1] + 1.5 + E),
-                (E - 2.0, E + 2.0)]  # both crosswalks and the RSU site opposite the stem
-        bld.roadside(bld.furniture, -E * ut + (curb + FURNITURE_OFFSET) * um, E * ut + (curb + FURNITURE_OFFSET) * um,
-                     um, excl)
-        site = (curb + 0.6) * um
-        rsu.append([site[0], site[1], math.atan2(-um[1], -um[0])])
+            bld.roadside(bld.furniture, f0 * u + (w + FURNITURE_OFFSET) * nn, extent * u + (w + FURNITURE_OFFSET) * nn,
+                         nn, [(geo.band_start[a] - 1.5 - f0, geo.band_end[a] + 1.5 - f0)])
 
-    for a in arms:
-        u, nn = U[a], N[a]
-        # crosswalk walkways: two sub-lanes at the band centre +- 0.6 m, opposite directions
-        mid, reach = (b0[a] + b1[a]) / 2, W[a] + sw - 0.5
+
+def _add_through_sidewalk(bld: _Builder, geo: JunctionGeometry) -> list[float]:
+    """At a T, the straight sidewalk opposite the stem, its walkways and roadside lines; returns its RSU site."""
+    m, sw, length, extent = geo.missing_arm, geo.sidewalk_width, geo.half_length, geo.half_extent
+    assert m is not None
+    ut, um = geo.direction((m + 3) % 4), geo.direction(m)  # along the through road (towards arm m-1), to arm m
+    curb = geo.box_edge[m]
+    bld.sidewalk.append(_rect(ut, um, -length, length, curb, curb + sw))
+    band_e = (geo.band_start[(m + 3) % 4], geo.band_end[(m + 3) % 4])  # crosswalk of arm m-1 along +ut
+    band_w = (-geo.band_end[(m + 1) % 4], -geo.band_start[(m + 1) % 4])  # crosswalk of arm m+1 along -ut
+    holes = [(band_w[0] - 1.0, band_w[1] + 1.0), (band_e[0] - 1.0, band_e[1] + 1.0)]
+    for a0, a1 in _split_interval(-length, length, holes):
+        for j, off in enumerate(PED_LANE_OFFSETS):
+            pa, pb = a0 * ut + (curb + off) * um, a1 * ut + (curb + off) * um
+            bld.walkway(*((pa, pb) if j == 0 else (pb, pa)), "sidewalk")
+    bld.roadside(bld.frontages, -extent * ut + (curb + sw) * um, extent * ut + (curb + sw) * um, um, [])
+    excl = [(band_w[0] - 1.5 + extent, band_w[1] + 1.5 + extent), (band_e[0] - 1.5 + extent, band_e[1] + 1.5 + extent),
+            (extent - 2.0, extent + 2.0)]  # both crosswalks and the RSU site opposite the stem
+    bld.roadside(bld.furniture, -extent * ut + (curb + FURNITURE_OFFSET) * um,
+                 extent * ut + (curb + FURNITURE_OFFSET) * um, um, excl)
+    site = (curb + RSU_CURB_OFFSET) * um
+    return [site[0], site[1], math.atan2(-um[1], -um[0])]
+
+
+def _add_crosswalk_walkways(bld: _Builder, geo: JunctionGeometry) -> None:
+    """Two walkways across every crosswalk band, at its centre +- 0.6 m, walking opposite ways."""
+    sw = geo.sidewalk_width
+    for a in geo.arms:
+        mid, reach = (geo.band_start[a] + geo.band_end[a]) / 2, geo.half_width[a] + sw - 0.5
         for sign in (-1.0, 1.0):
             along = mid + sign * CROSSWALK_SUBLANE_OFFSET
-            bld.walkway(P(a, along, -sign * reach), P(a, along, sign * reach), "crosswalk", stop_s=sw - 0.5,
-                        clear_s=sw - 0.5 + 2 * W[a], signal_group=ped_group)
-        if park_axis[a % 2]:
-            lat = n[a] * lw + pw / 2
-            a_lo, a_hi = bs[a] + PARKING_CLEARANCE, E
-            if a_hi - a_lo > 5.0:
-                bld.parking.append(ParkingStrip(Polyline.from_points([P(a, a_hi, lat), P(a, a_lo, lat)]), pw))
-                bld.parking.append(ParkingStrip(Polyline.from_points([P(a, a_lo, -lat), P(a, a_hi, -lat)]), pw))
-            bld.mark(_line(u, nn, bs[a], L, n[a] * lw), "solid")
-            bld.mark(_line(u, nn, bs[a], L, -n[a] * lw), "solid")
-        bld.mark(_line(u, nn, bs[a], L, 0.0), "double_solid")
-        for k in range(1, n[a]):
-            bld.mark(_line(u, nn, bs[a], L, k * lw), "dashed")
-            bld.mark(_line(u, nn, bs[a], L, -k * lw), "dashed")
-        stop = _frozen([P(a, bs[a], 0.0), P(a, bs[a], n[a] * lw)])
-        bld.stop_lines.append(stop)
-        bld.stop_groups.append(phase(a, movements(a, 0)[0][0]))  # the arm's main movement
-        bld.mark(stop, "stop")
+            bld.walkway(geo.point(a, along, -sign * reach), geo.point(a, along, sign * reach), "crosswalk",
+                        stop_s=sw - 0.5, clear_s=sw - 0.5 + 2 * geo.half_width[a],
+                        signal_group=geo.pedestrian_group)
 
-    params = dict(half_extent=E, half_length=L, lane_width=lw, sidewalk_width=sw, corner_radius=rc,
-                  crosswalk_width=cw)
-    kind = "intersection" if missing_arm is None else "t_junction"
-    return bld.finish(kind, params, junction, groups, np.array(rsu, dtype=np.float64))
+
+def _add_arm_markings(bld: _Builder, geo: JunctionGeometry) -> None:
+    """Per arm: parking strips and their edge lines, centre and lane lines, and the stop line."""
+    lw, pw, length = geo.lane_width, geo.parking_width, geo.half_length
+    for a in geo.arms:
+        u, nn, n, stop = geo.direction(a), geo.normal(a), geo.lanes[a], geo.stop_line[a]
+        if geo.parking[a]:
+            lat = n * lw + pw / 2
+            a_lo, a_hi = stop + PARKING_CLEARANCE, geo.half_extent
+            if a_hi - a_lo > 5.0:
+                bld.parking.append(ParkingStrip(Polyline.from_points([geo.point(a, a_hi, lat),
+                                                                      geo.point(a, a_lo, lat)]), pw))
+                bld.parking.append(ParkingStrip(Polyline.from_points([geo.point(a, a_lo, -lat),
+                                                                      geo.point(a, a_hi, -lat)]), pw))
+            bld.mark(_line(u, nn, stop, length, n * lw), "solid")
+            bld.mark(_line(u, nn, stop, length, -n * lw), "solid")
+        bld.mark(_line(u, nn, stop, length, 0.0), "double_solid")
+        for k in range(1, n):
+            bld.mark(_line(u, nn, stop, length, k * lw), "dashed")
+            bld.mark(_line(u, nn, stop, length, -k * lw), "dashed")
+        stop_line = _frozen([geo.point(a, stop, 0.0), geo.point(a, stop, n * lw)])
+        bld.stop_lines.append(stop_line)
+        bld.stop_groups.append(geo.signal_group(a, geo.movements(a, 0)[0][0]))  # the arm's main movement
+        bld.mark(stop_line, "stop")
 
 
 # -- sampling ----------------------------------------------------------------------------------
@@ -942,6 +1085,80 @@ def sample_layout(kind: str, rng: np.random.Generator, params: LayoutParams) -> 
 
 # -- scenery -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
+class ScenerySizes:
+    """Sizes and spacings of the clutter :func:`sample_scenery` places (metres; ``(lo, hi)`` pairs are
+    uniform ranges, size triples are the ranges of length, width or depth, and height)."""
+
+    overlap_margin: float = 0.05
+    """Clutter boxes (other than the parts of one vegetation cluster) keep this far apart."""
+    behind_sidewalk: float = 0.3
+    """Gap between the sidewalk's outer edge (the frontage line) and a bus shelter or a wall."""
+    shelter_size: tuple[Range, Range, Range] = ((3.5, 5.0), (1.3, 1.7), (2.3, 2.7))
+    """Length, depth and height of a bus shelter."""
+    shelter_min_frontage: float = 20.0
+    """Only frontages longer than this get a bus shelter, ..."""
+    shelter_end_margin: float = 5.0
+    """... placed at least this far from either end."""
+    frontage_start: Range = (0.0, 6.0)
+    """Where along a frontage the first building, wall or gap starts."""
+    frontage_end_margin: float = 3.0
+    """No building or wall starts closer than this to the end of its frontage."""
+    building_size: tuple[Range, Range, Range] = ((8.0, 30.0), (8.0, 20.0), (5.0, 25.0))
+    """Length (along the frontage), depth and height of a building."""
+    building_setback: Range = (1.0, 6.0)
+    """Distance of a building's front from the frontage line."""
+    building_min_length: float = 5.0
+    """Shorter buildings (cut by the end of the frontage) are left out."""
+    building_gap: Range = (2.0, 12.0)
+    """Gap after a building along the frontage."""
+    garden_prob: float = 0.3
+    """Probability of a vegetation cluster in front of a building set back far enough, ..."""
+    garden_min_setback: float = 3.2
+    """... that is, by more than this; ..."""
+    garden_margin: float = 0.3
+    """... the cluster stays this much short of the building front."""
+    wall_size: tuple[Range, Range, Range] = ((8.0, 25.0), (0.25, 0.5), (1.5, 3.0))
+    """Length, thickness and height of a wall."""
+    wall_min_length: float = 4.0
+    """Shorter walls (cut by the end of the frontage) are left out."""
+    wall_gap: Range = (2.0, 8.0)
+    """Gap after a wall along the frontage."""
+    empty_gap: Range = (5.0, 15.0)
+    """Length of a frontage slot left empty."""
+    bush_parts: tuple[int, int] = (1, 3)
+    """Boxes per vegetation cluster (inclusive range)."""
+    bush_size: tuple[Range, Range, Range] = ((1.0, 3.0), (1.0, 3.0), (0.8, 2.8))
+    """Length, width and height of one box of a vegetation cluster."""
+    bush_scatter: float = 0.8
+    """Standard deviation of a box's offset from its cluster's anchor (along and behind the line)."""
+    bush_offset: Range = (0.8, 1.0)
+    """Distance of a cluster's anchor behind the frontage line; the upper end grows to the room
+    available less ``bush_back_margin``."""
+    bush_back_margin: float = 1.0
+    """Room kept free behind a vegetation cluster's anchor."""
+    frontage_bush_depth: float = 6.0
+    """Room behind the frontage line assumed for the free-standing vegetation clusters."""
+    pole_width: Range = (0.25, 0.35)
+    """Width (and length) of a pole."""
+    tall_pole_prob: float = 0.7
+    """Share of poles that are street lights (the others are signs)."""
+    pole_height: tuple[Range, Range] = ((6.0, 9.0), (2.5, 3.5))
+    """Height of a street light and of a sign pole."""
+    pole_clearance: float = 0.5
+    """A pole stands at least this far from an excluded interval (crosswalks, RSU masts)."""
+    pole_spacing_jitter: Range = (0.7, 1.3)
+    """Each gap between poles is ``SceneryParams.pole_spacing`` times a factor from this range."""
+    tree_clearance: float = 3.0
+    """A tree stands at least this far from an excluded interval."""
+    trunk_width: Range = (0.3, 0.5)
+    """Width (and length) of a tree trunk."""
+    canopy_base: float = 4.2
+    """Trunk height and canopy bottom: above the tallest truck (3.8 m)."""
+    canopy_size: tuple[Range, Range, Range] = ((2.5, 4.0), (2.5, 4.0), (2.0, 3.5))
+    """Length, width and height of a tree canopy."""
+
+
+@dataclass(frozen=True)
 class SceneryParams:
     """Densities of the roadside clutter :func:`sample_scenery` places."""
 
@@ -956,6 +1173,8 @@ class SceneryParams:
     """Vegetation clusters per 100 m of frontage."""
     shelter_prob: float = 0.15
     """Probability of a bus shelter per frontage."""
+    sizes: ScenerySizes = field(default_factory=ScenerySizes)
+    """Sizes and spacings of the individual pieces."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -971,6 +1190,71 @@ _REFLECTIVITY_RANGES = {BUILDING: (0.3, 0.6), WALL: (0.25, 0.5), POLE: (0.5, 0.7
                         SHELTER: (0.4, 0.7)}
 
 
+class _ClutterSet:
+    """The clutter placed so far, and the rules a new box must pass: no road surface, no overlap."""
+
+    def __init__(self, layout: RoadLayout, margin: float) -> None:
+        self.boxes: list[np.ndarray] = []
+        self.kinds: list[int] = []
+        self.cluster: list[int] = []  # vegetation cluster id (-1: none); members may touch each other
+        self.keepout = layout.road_polygons + layout.sidewalk_polygons + layout.crosswalk_polygons
+        self.margin = margin
+        self._next_cluster = 0
+
+    def keep(self, box: np.ndarray, kind: int, cluster_id: int = -1) -> None:
+        """Add ``box`` unchecked (fixed boxes such as RSU masts)."""
+        self.boxes.append(box)
+        self.kinds.append(kind)
+        self.cluster.append(cluster_id)
+
+    def new_cluster(self) -> int:
+        """A fresh vegetation cluster id (boxes of one cluster may touch)."""
+        self._next_cluster += 1
+        return self._next_cluster - 1
+
+    def try_add(self, box: np.ndarray, kind: int, check_keepout: bool, cluster_id: int = -1) -> bool:
+        """Add ``box`` unless it touches a keep-out polygon (if checked) or another cluster's box."""
+        if check_keepout:
+            c, s = math.cos(box[6]), math.sin(box[6])
+            hl, hw = box[3] / 2, box[4] / 2
+            loc = np.array([[hl, hw], [hl, -hw], [-hl, hw], [-hl, -hw], [hl, 0], [-hl, 0], [0, hw], [0, -hw], [0, 0]])
+            pts = box[:2] + loc @ np.array([[c, s], [-s, c]])
+            if points_in_polygons(pts, self.keepout).any():
+                return False
+        if self.boxes:
+            hit = bev_boxes_overlap(box[None], np.array(self.boxes), margin=self.margin, vertical=True)[0]
+            if cluster_id >= 0:
+                hit &= np.array(self.cluster) != cluster_id
+            if hit.any():
+                return False
+        self.keep(box, kind, cluster_id)
+        return True
+
+    def drop_last(self) -> None:
+        """Remove the box added last."""
+        self.boxes.pop(), self.kinds.pop(), self.cluster.pop()
+
+    def to_scenery(self, rng: np.random.Generator) -> Scenery:
+        """Frozen arrays, with a reflectivity drawn per box from its kind's range."""
+        if self.boxes:
+            arr = np.array(self.boxes, dtype=np.float64)
+            kd = np.array(self.kinds, dtype=np.int64)
+        else:
+            arr, kd = np.zeros((0, 7)), np.zeros(0, dtype=np.int64)
+        lo = np.array([_REFLECTIVITY_RANGES[k][0] for k in kd])
+        hi = np.array([_REFLECTIVITY_RANGES[k][1] for k in kd])
+        refl = lo + (hi - lo) * rng.random(len(kd))
+        return Scenery(_frozen(arr), _frozen(kd, np.int64), _frozen(refl))
+
+
+def _box_at(line: RoadsideLine, s: float, offset: float, size_l: float, w: float, h: float, z0: float = 0.0,
+            yaw_extra: float = 0.0) -> np.ndarray:
+    """Box of size ``size_l x w x h`` standing at ``z0`` at arclength ``s``, ``offset`` outward of ``line``."""
+    p = line.point(s, offset)
+    yaw = math.atan2(line.direction[1], line.direction[0]) + yaw_extra
+    return np.array([p[0], p[1], z0 + h / 2, size_l, w, h, yaw])
+
+
 def sample_scenery(
     layout: RoadLayout,
     rng: np.random.Generator,
@@ -982,115 +1266,118 @@ def sample_scenery(
 
     Buildings, walls, bushes and shelters stand behind the sidewalks and never touch a road,
     sidewalk or crosswalk polygon; poles and tree trunks stand in the furniture strip next to the
-    curb (clear of crosswalks); tree canopies start 4.2 m above ground, above the tallest truck.
-    No two clutter boxes intersect in 3D except the parts of one vegetation cluster.
+    curb (clear of crosswalks); tree canopies start ``sizes.canopy_base`` (4.2 m) above ground,
+    above the tallest truck. No two clutter boxes intersect in 3D except the parts of one
+    vegetation cluster.
     """
-    boxes: list[np.ndarray] = []
-    kinds: list[int] = []
-    cluster: list[int] = []  # vegetation cluster id (-1: none); members may touch each other
+    clutter = _ClutterSet(layout, params.sizes.overlap_margin)
     if fixed_boxes is not None and len(fixed_boxes):
         fixed = np.asarray(fixed_boxes, dtype=np.float64).reshape(-1, 7)
         for bx, kd in zip(fixed, np.asarray(fixed_kinds), strict=True):
-            boxes.append(bx)
-            kinds.append(int(kd))
-            cluster.append(-1)
-    keepout = layout.road_polygons + layout.sidewalk_polygons + layout.crosswalk_polygons
-    next_cluster = [0]
-
-    def try_add(box: np.ndarray, kind: int, check_keepout: bool, cluster_id: int = -1) -> bool:
-        if check_keepout:
-            c, s = math.cos(box[6]), math.sin(box[6])
-            hl, hw = box[3] / 2, box[4] / 2
-            loc = np.array([[hl, hw], [hl, -hw], [-hl, hw], [-hl, -hw], [hl, 0], [-hl, 0], [0, hw], [0, -hw], [0, 0]])
-            pts = box[:2] + loc @ np.array([[c, s], [-s, c]])
-            if points_in_polygons(pts, keepout).any():
-                return False
-        if boxes:
-            hit = bev_boxes_overlap(box[None], np.array(boxes), margin=0.05, vertical=True)[0]
-            if cluster_id >= 0:
-                hit &= np.array(cluster) != cluster_id
-            if hit.any():
-                return False
-        boxes.append(box)
-        kinds.append(kind)
-        cluster.append(cluster_id)
-        return True
-
-    def box_at(line: RoadsideLine, s: float, offset: float, size_l: float, w: float, h: float, z0: float = 0.0,
-               yaw_extra: float = 0.0) -> np.ndarray:
-        p = line.point(s, offset)
-        yaw = math.atan2(line.direction[1], line.direction[0]) + yaw_extra
-        return np.array([p[0], p[1], z0 + h / 2, size_l, w, h, yaw])
-
-    def bush(line: RoadsideLine, s: float, depth: float) -> None:
-        cid = next_cluster[0]
-        next_cluster[0] += 1
-        k = int(rng.integers(1, 4))
-        off0 = float(rng.uniform(0.8, max(1.0, depth - 1.0)))
-        for _ in range(k):
-            size_l, w, h = rng.uniform(1.0, 3.0), rng.uniform(1.0, 3.0), rng.uniform(0.8, 2.8)
-            ds, do = rng.normal(0.0, 0.8, size=2)
-            yaw = float(rng.uniform(-np.pi, np.pi))
-            b = box_at(line, s + ds, off0 + abs(do) + max(size_l, w) / 2, size_l, w, h, yaw_extra=yaw)
-            try_add(b, VEGETATION, True, cid)
-
+            clutter.keep(bx, int(kd))
     # bus shelters first (just behind the sidewalk), then the frontages
     for line in layout.frontages:
-        if rng.random() < params.shelter_prob and line.length > 20:
-            size_l, w, h = rng.uniform(3.5, 5.0), rng.uniform(1.3, 1.7), rng.uniform(2.3, 2.7)
-            s = rng.uniform(5.0, line.length - 5.0)
-            try_add(box_at(line, s, 0.3 + w / 2, size_l, w, h), SHELTER, True)
+        _place_shelter(clutter, line, rng, params)
     for line in layout.frontages:
-        s = float(rng.uniform(0.0, 6.0))
-        while s < line.length - 3.0:
-            r = rng.random()
-            if r < params.building_prob:
-                size_l = min(float(rng.uniform(8.0, 30.0)), line.length - s)
-                depth, h = rng.uniform(8.0, 20.0), rng.uniform(5.0, 25.0)
-                setback = float(rng.uniform(1.0, 6.0))
-                if size_l > 5.0:
-                    try_add(box_at(line, s + size_l / 2, setback + depth / 2, size_l, depth, h), BUILDING, True)
-                    if setback > 3.2 and rng.random() < 0.3:
-                        bush(line, s + rng.uniform(0.0, size_l), setback - 0.3)
-                s += size_l + rng.uniform(2.0, 12.0)
-            elif r < params.building_prob + params.wall_prob:
-                size_l = min(float(rng.uniform(8.0, 25.0)), line.length - s)
-                th, h = rng.uniform(0.25, 0.5), rng.uniform(1.5, 3.0)
-                if size_l > 4.0:
-                    try_add(box_at(line, s + size_l / 2, 0.3 + th / 2, size_l, th, h), WALL, True)
-                s += size_l + rng.uniform(2.0, 8.0)
-            else:
-                gap = float(rng.uniform(5.0, 15.0))
-                s += gap
-        n_bush = rng.poisson(params.bush_density * line.length / 100.0)
-        for s in np.sort(rng.uniform(0.0, line.length, size=n_bush)):
-            bush(line, float(s), 6.0)
+        _place_frontage(clutter, line, rng, params)
     for line in layout.furniture_lines:
-        s = float(rng.uniform(0.0, params.pole_spacing))
-        while s < line.length:
-            if not line.is_excluded(s - 0.5, s + 0.5):
-                wd = rng.uniform(0.25, 0.35)
-                h = rng.uniform(6.0, 9.0) if rng.random() < 0.7 else rng.uniform(2.5, 3.5)
-                try_add(box_at(line, s, 0.0, wd, wd, h), POLE, False)
-            s += params.pole_spacing * rng.uniform(0.7, 1.3)
-        n_tree = rng.poisson(params.tree_density * line.length / 100.0)
-        for s in np.sort(rng.uniform(0.0, line.length, size=n_tree)):
-            if line.is_excluded(s - 3.0, s + 3.0):
-                continue
-            trunk = rng.uniform(0.3, 0.5)
-            t_box = box_at(line, float(s), 0.0, trunk, trunk, 4.2)
-            cl, cw_, ch = rng.uniform(2.5, 4.0), rng.uniform(2.5, 4.0), rng.uniform(2.0, 3.5)
-            canopy = box_at(line, float(s), 0.0, cl, cw_, ch, z0=4.2, yaw_extra=float(rng.uniform(-np.pi, np.pi)))
-            cid = next_cluster[0]
-            next_cluster[0] += 1
-            if try_add(t_box, VEGETATION, False, cid) and not try_add(canopy, VEGETATION, False, cid):
-                boxes.pop(), kinds.pop(), cluster.pop()  # no canopy room: drop the trunk too
-    if boxes:
-        arr = np.array(boxes, dtype=np.float64)
-        kd = np.array(kinds, dtype=np.int64)
-    else:
-        arr, kd = np.zeros((0, 7)), np.zeros(0, dtype=np.int64)
-    lo = np.array([_REFLECTIVITY_RANGES[k][0] for k in kd])
-    hi = np.array([_REFLECTIVITY_RANGES[k][1] for k in kd])
-    refl = lo + (hi - lo) * rng.random(len(kd))
-    return Scenery(_frozen(arr), _frozen(kd, np.int64), _frozen(refl))
+        _place_poles(clutter, line, rng, params)
+        _place_trees(clutter, line, rng, params)
+    return clutter.to_scenery(rng)
+
+
+def _place_shelter(clutter: _ClutterSet, line: RoadsideLine, rng: np.random.Generator, params: SceneryParams) -> None:
+    """With ``shelter_prob``, a bus shelter just behind the sidewalk of a long enough frontage."""
+    sz = params.sizes
+    if rng.random() < params.shelter_prob and line.length > sz.shelter_min_frontage:
+        size_l, w, h = (rng.uniform(*r) for r in sz.shelter_size)
+        s = rng.uniform(sz.shelter_end_margin, line.length - sz.shelter_end_margin)
+        clutter.try_add(_box_at(line, s, sz.behind_sidewalk + w / 2, size_l, w, h), SHELTER, True)
+
+
+def _place_frontage(clutter: _ClutterSet, line: RoadsideLine, rng: np.random.Generator,
+                    params: SceneryParams) -> None:
+    """Slots of buildings, walls and gaps along a frontage, then free-standing vegetation clusters."""
+    sz = params.sizes
+    s = float(rng.uniform(*sz.frontage_start))
+    while s < line.length - sz.frontage_end_margin:
+        r = rng.random()
+        if r < params.building_prob:
+            s += _place_building(clutter, line, s, rng, sz)
+        elif r < params.building_prob + params.wall_prob:
+            s += _place_wall(clutter, line, s, rng, sz)
+        else:
+            gap = float(rng.uniform(*sz.empty_gap))
+            s += gap
+    n_bush = rng.poisson(params.bush_density * line.length / 100.0)
+    for s in np.sort(rng.uniform(0.0, line.length, size=n_bush)):
+        _place_bushes(clutter, line, float(s), sz.frontage_bush_depth, rng, sz)
+
+
+def _place_building(clutter: _ClutterSet, line: RoadsideLine, s: float, rng: np.random.Generator,
+                    sz: ScenerySizes) -> float:
+    """A building (maybe with a front garden) starting at ``s``; returns the length of its slot."""
+    length_range, depth_range, height_range = sz.building_size
+    size_l = min(float(rng.uniform(*length_range)), line.length - s)
+    depth, h = rng.uniform(*depth_range), rng.uniform(*height_range)
+    setback = float(rng.uniform(*sz.building_setback))
+    if size_l > sz.building_min_length:
+        clutter.try_add(_box_at(line, s + size_l / 2, setback + depth / 2, size_l, depth, h), BUILDING, True)
+        if setback > sz.garden_min_setback and rng.random() < sz.garden_prob:
+            _place_bushes(clutter, line, s + rng.uniform(0.0, size_l), setback - sz.garden_margin, rng, sz)
+    return size_l + rng.uniform(*sz.building_gap)
+
+
+def _place_wall(clutter: _ClutterSet, line: RoadsideLine, s: float, rng: np.random.Generator,
+                sz: ScenerySizes) -> float:
+    """A wall just behind the sidewalk starting at ``s``; returns the length of its slot."""
+    length_range, thickness_range, height_range = sz.wall_size
+    size_l = min(float(rng.uniform(*length_range)), line.length - s)
+    th, h = rng.uniform(*thickness_range), rng.uniform(*height_range)
+    if size_l > sz.wall_min_length:
+        clutter.try_add(_box_at(line, s + size_l / 2, sz.behind_sidewalk + th / 2, size_l, th, h), WALL, True)
+    return size_l + rng.uniform(*sz.wall_gap)
+
+
+def _place_bushes(clutter: _ClutterSet, line: RoadsideLine, s: float, depth: float, rng: np.random.Generator,
+                  sz: ScenerySizes) -> None:
+    """One vegetation cluster of a few boxes near ``s``, within ``depth`` behind the frontage line."""
+    cid = clutter.new_cluster()
+    k = int(rng.integers(sz.bush_parts[0], sz.bush_parts[1] + 1))
+    off0 = float(rng.uniform(sz.bush_offset[0], max(sz.bush_offset[1], depth - sz.bush_back_margin)))
+    for _ in range(k):
+        size_l, w, h = (rng.uniform(*r) for r in sz.bush_size)
+        ds, do = rng.normal(0.0, sz.bush_scatter, size=2)
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        b = _box_at(line, s + ds, off0 + abs(do) + max(size_l, w) / 2, size_l, w, h, yaw_extra=yaw)
+        clutter.try_add(b, VEGETATION, True, cid)
+
+
+def _place_poles(clutter: _ClutterSet, line: RoadsideLine, rng: np.random.Generator, params: SceneryParams) -> None:
+    """Street lights and sign poles about every ``pole_spacing`` metres along a furniture line."""
+    sz = params.sizes
+    s = float(rng.uniform(0.0, params.pole_spacing))
+    while s < line.length:
+        if not line.is_excluded(s - sz.pole_clearance, s + sz.pole_clearance):
+            wd = rng.uniform(*sz.pole_width)
+            tall = rng.random() < sz.tall_pole_prob
+            h = rng.uniform(*sz.pole_height[0 if tall else 1])
+            clutter.try_add(_box_at(line, s, 0.0, wd, wd, h), POLE, False)
+        s += params.pole_spacing * rng.uniform(*sz.pole_spacing_jitter)
+
+
+def _place_trees(clutter: _ClutterSet, line: RoadsideLine, rng: np.random.Generator, params: SceneryParams) -> None:
+    """Street trees (a trunk and a canopy above the trucks) along a furniture line; both or neither."""
+    sz = params.sizes
+    n_tree = rng.poisson(params.tree_density * line.length / 100.0)
+    for s in np.sort(rng.uniform(0.0, line.length, size=n_tree)):
+        if line.is_excluded(s - sz.tree_clearance, s + sz.tree_clearance):
+            continue
+        trunk = rng.uniform(*sz.trunk_width)
+        t_box = _box_at(line, float(s), 0.0, trunk, trunk, sz.canopy_base)
+        cl, cw, ch = (rng.uniform(*r) for r in sz.canopy_size)
+        canopy = _box_at(line, float(s), 0.0, cl, cw, ch, z0=sz.canopy_base,
+                         yaw_extra=float(rng.uniform(-np.pi, np.pi)))
+        cid = clutter.new_cluster()
+        if clutter.try_add(t_box, VEGETATION, False, cid) and not clutter.try_add(canopy, VEGETATION, False, cid):
+            clutter.drop_last()  # no canopy room: drop the trunk too

@@ -40,7 +40,7 @@ from hydra_env.world.roads import (
     sample_layout,
     sample_scenery,
 )
-from hydra_env.world.traffic import V_MAX, VEHICLE, TrafficParams, simulate_traffic
+from hydra_env.world.traffic import V_MAX, VEHICLE, Traffic, TrafficParams, simulate_traffic
 
 __all__ = ["AGENT_TYPES", "CLUTTER_KIND_NAMES", "SceneBoxes", "Scenario", "ScenarioConfig", "ScenarioGenerator"]
 
@@ -306,45 +306,16 @@ class ScenarioGenerator:
             raise TypeError(f"config must be a ScenarioConfig; got {type(self.config).__name__}")
 
     def generate(self, seed: int) -> Scenario:
+        """The scenario of ``seed``: the same arrays, byte for byte, for the same seed and config."""
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer; got {seed!r}")
         cfg = self.config
         r_layout, r_traffic, r_scenery, r_agents = np.random.default_rng(int(seed)).spawn(4)
-
-        # layout
-        if cfg.layout_kind is not None:
-            kind = cfg.layout_kind
-        else:
-            p = np.asarray(cfg.layout_probs, dtype=np.float64)
-            kind = LAYOUT_KINDS[int(r_layout.choice(len(LAYOUT_KINDS), p=p / p.sum()))]
-        runout = V_MAX * cfg.num_frames * cfg.dt + 10.0  # traffic leaving the scene stays on a road
-        layout = sample_layout(kind, r_layout, LayoutParams(
-            lanes_per_direction=cfg.lanes_per_direction, lane_width=cfg.lane_width,
-            sidewalk_width=cfg.sidewalk_width, corner_radius=cfg.corner_radius, crosswalk_width=cfg.crosswalk_width,
-            parking_prob=cfg.parking_prob, midblock_crosswalk_prob=cfg.midblock_crosswalk_prob,
-            half_extent=cfg.half_extent, half_length=cfg.half_extent + runout))
-
-        # traffic
-        tp = TrafficParams(
-            vehicle_density=float(r_traffic.uniform(*cfg.vehicle_density)), max_vehicles=cfg.max_vehicles,
-            truck_fraction=cfg.truck_fraction, pedestrian_density=float(r_traffic.uniform(*cfg.pedestrian_density)),
-            max_pedestrians=cfg.max_pedestrians, parked_density=float(r_traffic.uniform(*cfg.parked_density)),
-            max_parked=cfg.max_parked, warmup_s=cfg.warmup_s, green_s=cfg.green_s, left_green_s=cfg.left_green_s,
-            start_in_green_prob=cfg.start_in_green_prob)
-        traffic = simulate_traffic(layout, tp, r_traffic, cfg.num_frames, cfg.dt)
+        layout = self._layout(r_layout)
+        traffic = self._traffic(layout, r_traffic)
         n_obj = len(traffic.labels)
-
         # RSUs (junctions only) and their masts, then the rest of the clutter around them
-        if layout.is_junction and len(layout.rsu_sites):
-            n_rsu = min(int(r_agents.integers(cfg.num_rsus[0], cfg.num_rsus[1] + 1)), len(layout.rsu_sites))
-            sites = np.sort(r_agents.choice(len(layout.rsu_sites), size=n_rsu, replace=False))
-        else:
-            sites = np.zeros(0, dtype=np.int64)
-        rsu_pose = layout.rsu_sites[sites].reshape(-1, 3)
-        rsu_height = r_agents.uniform(*cfg.rsu_height, size=len(sites))
-        mast_h = rsu_height - RSU_MAST_GAP
-        masts = np.column_stack([rsu_pose[:, 0], rsu_pose[:, 1], mast_h / 2, np.full(len(sites), 0.3),
-                                 np.full(len(sites), 0.3), mast_h, rsu_pose[:, 2]]).reshape(-1, 7)
+        sites, rsu_pose, rsu_height, masts = self._rsus(layout, r_agents)
         scenery = sample_scenery(layout, r_scenery, SceneryParams(
             building_prob=cfg.building_prob, wall_prob=cfg.wall_prob, pole_spacing=cfg.pole_spacing,
             tree_density=cfg.tree_density, bush_density=cfg.bush_density, shelter_prob=cfg.shelter_prob),
@@ -384,7 +355,50 @@ class ScenarioGenerator:
             signal_green=_ro(traffic.signal_green, bool),
         )
 
-    def _pick_cavs(self, traffic: Any, rng: np.random.Generator) -> tuple[int, list[int]]:
+    def _layout(self, rng: np.random.Generator) -> RoadLayout:
+        """The road layout: the configured kind (or one drawn by ``layout_probs``), roads long enough
+        that traffic leaving the scene stays on a road."""
+        cfg = self.config
+        if cfg.layout_kind is not None:
+            kind = cfg.layout_kind
+        else:
+            p = np.asarray(cfg.layout_probs, dtype=np.float64)
+            kind = LAYOUT_KINDS[int(rng.choice(len(LAYOUT_KINDS), p=p / p.sum()))]
+        runout = V_MAX * cfg.num_frames * cfg.dt + 10.0  # traffic leaving the scene stays on a road
+        return sample_layout(kind, rng, LayoutParams(
+            lanes_per_direction=cfg.lanes_per_direction, lane_width=cfg.lane_width,
+            sidewalk_width=cfg.sidewalk_width, corner_radius=cfg.corner_radius, crosswalk_width=cfg.crosswalk_width,
+            parking_prob=cfg.parking_prob, midblock_crosswalk_prob=cfg.midblock_crosswalk_prob,
+            half_extent=cfg.half_extent, half_length=cfg.half_extent + runout))
+
+    def _traffic(self, layout: RoadLayout, rng: np.random.Generator) -> Traffic:
+        """Traffic over the sequence, at densities drawn from the configured ranges."""
+        cfg = self.config
+        tp = TrafficParams(
+            vehicle_density=float(rng.uniform(*cfg.vehicle_density)), max_vehicles=cfg.max_vehicles,
+            truck_fraction=cfg.truck_fraction, pedestrian_density=float(rng.uniform(*cfg.pedestrian_density)),
+            max_pedestrians=cfg.max_pedestrians, parked_density=float(rng.uniform(*cfg.parked_density)),
+            max_parked=cfg.max_parked, warmup_s=cfg.warmup_s, green_s=cfg.green_s, left_green_s=cfg.left_green_s,
+            start_in_green_prob=cfg.start_in_green_prob)
+        return simulate_traffic(layout, tp, rng, cfg.num_frames, cfg.dt)
+
+    def _rsus(self, layout: RoadLayout,
+              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """RSUs at junctions: chosen site indices, poses ``(R, 3)``, sensor heights and mast boxes ``(R, 7)``."""
+        cfg = self.config
+        if layout.is_junction and len(layout.rsu_sites):
+            n_rsu = min(int(rng.integers(cfg.num_rsus[0], cfg.num_rsus[1] + 1)), len(layout.rsu_sites))
+            sites = np.sort(rng.choice(len(layout.rsu_sites), size=n_rsu, replace=False))
+        else:
+            sites = np.zeros(0, dtype=np.int64)
+        rsu_pose = layout.rsu_sites[sites].reshape(-1, 3)
+        rsu_height = rng.uniform(*cfg.rsu_height, size=len(sites))
+        mast_h = rsu_height - RSU_MAST_GAP
+        masts = np.column_stack([rsu_pose[:, 0], rsu_pose[:, 1], mast_h / 2, np.full(len(sites), 0.3),
+                                 np.full(len(sites), 0.3), mast_h, rsu_pose[:, 2]]).reshape(-1, 7)
+        return sites, rsu_pose, rsu_height, masts
+
+    def _pick_cavs(self, traffic: Traffic, rng: np.random.Generator) -> tuple[int, list[int]]:
         """The ego (moving, near the centre, approaching it where possible) and the other CAVs."""
         cfg = self.config
         boxes, speeds = traffic.boxes, traffic.speeds

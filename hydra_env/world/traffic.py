@@ -418,6 +418,56 @@ def _length_within(path: Polyline, radius: float) -> float:
 
 
 # -- simulation --------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class _Actors:
+    """Per-actor constants of one simulation (arrays over the actors in spawn order: vehicles first)."""
+
+    route: np.ndarray
+    label: np.ndarray
+    size: np.ndarray
+    v0: np.ndarray
+    a_max: np.ndarray
+    headway: np.ndarray
+    s0: np.ndarray
+    lateral: np.ndarray
+    is_ped: np.ndarray
+    hl: np.ndarray
+    """Half lengths."""
+    b_comf: np.ndarray
+    b_hard: np.ndarray
+    b_start: np.ndarray
+    margin: np.ndarray
+    grp: np.ndarray
+    """Signal group of the route (-1: none)."""
+    stop: np.ndarray
+    zend: np.ndarray
+    rlen: np.ndarray
+    has_stop: np.ndarray
+    n_vehicles: int
+    """Actors ``0..n_vehicles-1`` are vehicles and trucks, the rest pedestrians."""
+
+    @classmethod
+    def from_spawn(cls, sp: _Spawn, net: _Network, n_vehicles: int) -> _Actors:
+        """Arrays of the spawned actors, with their routes' stop points and braking limits."""
+        route = np.array(sp.route, dtype=np.int64)
+        size = np.array(sp.size, dtype=np.float64).reshape(-1, 3)
+        is_ped = net.is_ped[route]
+        grp = net.group[route]
+        return cls(
+            route=route, label=np.array(sp.label, dtype=np.int64), size=size, v0=np.array(sp.v0),
+            a_max=np.array(sp.a_max), headway=np.array(sp.headway), s0=np.array(sp.s0),
+            lateral=np.array(sp.lateral), is_ped=is_ped, hl=size[:, 0] / 2, b_comf=np.where(is_ped, 1.0, 2.0),
+            b_hard=np.where(is_ped, B_HARD[True], B_HARD[False]),
+            b_start=np.where(is_ped, B_STOP_START[True], B_STOP_START[False]),
+            margin=np.where(is_ped, STOP_MARGIN[True], STOP_MARGIN[False]), grp=grp, stop=net.stop[route],
+            zend=net.zone_end[route], rlen=net.length[route], has_stop=grp >= 0, n_vehicles=n_vehicles,
+        )
+
+    @property
+    def n(self) -> int:
+        return len(self.route)
+
+
 def simulate_traffic(layout: RoadLayout, params: TrafficParams, rng: np.random.Generator, num_frames: int,
                      dt: float) -> Traffic:
     """Place actors on ``layout`` and simulate ``num_frames`` frames at ``dt`` (after a warm-up).
@@ -426,15 +476,34 @@ def simulate_traffic(layout: RoadLayout, params: TrafficParams, rng: np.random.G
     and the parked vehicles inside it. Order: moving vehicles / trucks, pedestrians, parked.
     """
     net = _Network(layout)
-    E = layout.half_extent
     warm_steps = int(round(params.warmup_s / dt))
     sp = _Spawn([], [], [], [], [], [], [], [], [], [])
+    _spawn_vehicles(layout, net, params, rng, sp)
+    n_vehicles = len(sp.route)
+    _spawn_pedestrians(layout, net, params, rng, sp)
+    act = _Actors.from_spawn(sp, net, n_vehicles)
+    signals, ped_group = _start_signals(layout, params, rng)
+    s_hist, v_hist, g_hist, interventions = _run(net, act, signals, ped_group, np.array(sp.s, dtype=np.float64),
+                                                 np.array(sp.v, dtype=np.float64), warm_steps, num_frames, dt)
+    x, y, h = net.pose(act.route[None, :], s_hist, act.lateral[None, :])
+    idx = _kept_actors(x, y, act, layout.half_extent, params.max_pedestrians, rng)
+    moving = _moving_boxes(x, y, h, act.size, idx)
+    T = num_frames
+    p_boxes, p_labels = _park(layout, params, rng)
+    boxes = np.concatenate([moving, np.broadcast_to(p_boxes[None], (T, len(p_boxes), 7))], axis=1)
+    labels = np.concatenate([act.label[idx], p_labels])
+    speeds = np.concatenate([v_hist[:, idx], np.zeros((T, len(p_labels)))], axis=1)
+    parked = np.concatenate([np.zeros(len(idx), dtype=bool), np.ones(len(p_labels), dtype=bool)])
+    refl = sample_reflectivity(labels, rng)
+    return Traffic(labels=labels, boxes=np.ascontiguousarray(boxes), speeds=speeds, reflectivity=refl, parked=parked,
+                   signal_green=g_hist, safety_interventions=interventions)
 
-    # densities, capped so the populated scene stays within the box budget
-    drive_len = sum(_length_within(ln.path, E) for ln in layout.lanes)
+
+def _spawn_vehicles(layout: RoadLayout, net: _Network, params: TrafficParams, rng: np.random.Generator,
+                    sp: _Spawn) -> None:
+    """Queues of moving vehicles on every lane, at a density capped so the scene stays within the box budget."""
+    drive_len = sum(_length_within(ln.path, layout.half_extent) for ln in layout.lanes)
     dens_v = min(params.vehicle_density, 100.0 * params.max_vehicles / max(drive_len, 1.0))
-    side_len = sum(_length_within(w.path, E) for w in layout.walkways if w.kind == "sidewalk")
-    dens_p = min(params.pedestrian_density / 2.0, 100.0 * params.max_pedestrians / max(side_len, 1.0))
     upstream = params.warmup_s * 14.0  # vehicles beyond the drawn roads that drive in during the warm-up
     weights_by_turn = dict(zip(("straight", "left", "right"), params.turn_weights, strict=True))
     for ln in layout.lanes:
@@ -458,7 +527,13 @@ def simulate_traffic(layout: RoadLayout, params: TrafficParams, rng: np.random.G
         else:
             _spawn_queue(rng, sp, rids, w, ln.path.length, -upstream, dens_v, None, False, params.truck_fraction,
                          truck_ok)
-    n_vehicles = len(sp.route)
+
+
+def _spawn_pedestrians(layout: RoadLayout, net: _Network, params: TrafficParams, rng: np.random.Generator,
+                       sp: _Spawn) -> None:
+    """Pedestrians along every sidewalk walkway, and groups waiting at some crosswalk curbs."""
+    side_len = sum(_length_within(w.path, layout.half_extent) for w in layout.walkways if w.kind == "sidewalk")
+    dens_p = min(params.pedestrian_density / 2.0, 100.0 * params.max_pedestrians / max(side_len, 1.0))
     for wk in layout.walkways:
         r = net.route_of_walkway[wk.id]
         if wk.kind == "sidewalk":
@@ -467,31 +542,10 @@ def simulate_traffic(layout: RoadLayout, params: TrafficParams, rng: np.random.G
         elif rng.random() < params.crosswalk_wait_prob:
             _spawn_queue(rng, sp, [r], np.ones(1), wk.stop_s - 0.1, 0.0, 60.0, wk.stop_s, True, 0.0, np.zeros(1, bool))
 
-    route = np.array(sp.route, dtype=np.int64)
-    s = np.array(sp.s, dtype=np.float64)
-    v = np.array(sp.v, dtype=np.float64)
-    label = np.array(sp.label, dtype=np.int64)
-    size = np.array(sp.size, dtype=np.float64).reshape(-1, 3)
-    v0 = np.array(sp.v0)
-    a_max = np.array(sp.a_max)
-    headway = np.array(sp.headway)
-    s0 = np.array(sp.s0)
-    lateral = np.array(sp.lateral)
-    n = len(route)
-    is_ped = net.is_ped[route]
-    hl = size[:, 0] / 2
-    b_comf = np.where(is_ped, 1.0, 2.0)
-    b_hard = np.where(is_ped, B_HARD[True], B_HARD[False])
-    b_start = np.where(is_ped, B_STOP_START[True], B_STOP_START[False])
-    margin = np.where(is_ped, STOP_MARGIN[True], STOP_MARGIN[False])
-    grp = net.group[route]
-    stop = net.stop[route]
-    zend = net.zone_end[route]
-    rlen = net.length[route]
-    has_stop = grp >= 0
-    ar = np.arange(n)
 
-    # signals: random phase and elapsed time at the start of the warm-up
+def _start_signals(layout: RoadLayout, params: TrafficParams,
+                   rng: np.random.Generator) -> tuple[SignalController, int]:
+    """Signals at a random phase and elapsed time at the start of the warm-up, and the pedestrian group (-1: none)."""
     groups = layout.signal_groups
     ped_group = groups.index("pedestrian") if "pedestrian" in groups else -1
     n_groups = len(groups)
@@ -509,10 +563,16 @@ def simulate_traffic(layout: RoadLayout, params: TrafficParams, rng: np.random.G
         else:
             phase = int(rng.integers(n_groups))
             elapsed = float(rng.uniform(0.0, green_s[phase]))
-    signals = SignalController(green_s, params.amber_s, params.all_red_s, phase, elapsed)
-    need = np.where(is_ped, (zend - stop) / np.maximum(v0, 0.1) + 2.0, 0.0)
-    committed = np.zeros(n, dtype=bool)
+    return SignalController(green_s, params.amber_s, params.all_red_s, phase, elapsed), ped_group
 
+
+def _run(net: _Network, act: _Actors, signals: SignalController, ped_group: int, s: np.ndarray, v: np.ndarray,
+         warm_steps: int, num_frames: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Step the actors from their spawn state; route positions, speeds and greens of the recorded frames,
+    and the safety interventions that reach a recorded frame."""
+    n, n_groups = act.n, signals.num_groups
+    need = np.where(act.is_ped, (act.zend - act.stop) / np.maximum(act.v0, 0.1) + 2.0, 0.0)
+    committed = np.zeros(n, dtype=bool)
     total = warm_steps + num_frames
     s_hist = np.empty((num_frames, n))
     v_hist = np.empty((num_frames, n))
@@ -527,104 +587,141 @@ def simulate_traffic(layout: RoadLayout, params: TrafficParams, rng: np.random.G
             break
         if n == 0:
             continue
-        # positions of every actor in every other actor's route coordinates
-        k = (net.offs[route][:, 1:] <= s[:, None]).sum(axis=1)
-        seg = net.segs[route, k]
-        local = s - net.offs[route, k]
-        pos = net.seg_off[route[:, None], seg[None, :]] + local[None, :]
-        sib = net.sib_off[route[:, None], seg[None, :]] + local[None, :]
-        sib_ok = (local - hl)[None, :] < net.sib_sep[route[:, None], seg[None, :]]
-        pos = np.where(np.isfinite(pos), pos, np.where(sib_ok, sib, np.nan))
-        pos[ar, ar] = np.nan
-        with np.errstate(invalid="ignore"):
-            ahead = pos > s[:, None]
-        gaps = np.where(ahead, pos - s[:, None] - hl[:, None] - hl[None, :], np.inf)
-        lead = np.argmin(gaps, axis=1)
-        gap = gaps[ar, lead]
-        has_lead = np.isfinite(gap)
-        lead_pos = pos[ar, lead]
-        # IDM
-        v_des = np.maximum(np.minimum(v0, net.speed_envelope(route, s)), 0.5)
-        free = a_max * (1.0 - (v / v_des) ** 4)
-        dv = v - v[lead]
-        s_star = s0 + np.maximum(0.0, v * headway + v * dv / (2.0 * np.sqrt(a_max * b_comf)))
-        inter = np.where(has_lead, a_max * (s_star / np.maximum(gap, 0.05)) ** 2, 0.0)
-        acc = free - inter
-        # stop points: red signals, walkway ends
-        green = signals.green()
-        front = s + hl
-        allowed = np.zeros(n, dtype=bool)
-        if n_groups:
-            allowed = green[np.maximum(grp, 0)] & has_stop
-            if ped_group >= 0:
-                allowed &= ~is_ped | (signals.green_left(ped_group) >= need)
-        must_stop = has_stop & (front <= stop + 1e-6) & ~committed & ~allowed
-        gap_stop = np.where(must_stop, stop - margin - front, np.inf)
-        gap_stop = np.where(is_ped, np.minimum(gap_stop, rlen - margin - front), gap_stop)
-        d_req = v * v / (2.0 * np.maximum(gap_stop, 0.01))
-        active = np.isfinite(gap_stop) & ((d_req >= b_start) | (gap_stop < 0.5))
-        acc = np.where(active, np.minimum(acc, -d_req), acc)
-        acc = np.clip(acc, -b_hard, a_max)
-        # ballistic update (stop within the step rather than reverse)
-        v_new = v + acc * dt
-        stops = v_new < 0.0
-        ds = np.where(stops, v * v / (2.0 * np.maximum(-acc, 1e-9)), v * dt + 0.5 * acc * dt * dt)
-        v_new = np.clip(v_new, 0.0, V_MAX)
-        # safety projection: never closer than SAFETY_GAP to the leader, never past a must-stop point
-        hard = np.where(np.isfinite(gap_stop), s + gap_stop + margin, np.inf)
-        over_hard = s + ds > hard + 1e-9
-        ds = np.where(over_hard, np.maximum(hard - s, 0.0), ds)
-        v_new = np.where(over_hard, 0.0, v_new)
-        for _ in range(3):
-            limit = np.where(has_lead, lead_pos + ds[lead] - hl - hl[lead] - SAFETY_GAP, np.inf)
-            over = s + ds > limit + 1e-9
-            if not over.any():
-                break
-            if step >= warm_steps - 1:  # only count what reaches a recorded frame
-                interventions += int(np.count_nonzero(over))
-            ds = np.where(over, np.maximum(limit - s, 0.0), ds)
-            v_new = np.where(over, np.minimum(v_new, v_new[lead]), v_new)
+        lead, gap, has_lead, lead_pos = _leaders(net, act, s)
+        acc = _idm_acceleration(net, act, s, v, lead, gap, has_lead)
+        gap_stop = _stop_gaps(act, signals, ped_group, need, committed, s)
+        acc = _brake_for_stops(act, acc, v, gap_stop)
+        ds, v_new, n_over = _advance(act, s, v, acc, gap_stop, lead, has_lead, lead_pos, dt)
+        if step >= warm_steps - 1:  # only count what reaches a recorded frame
+            interventions += n_over
         s = s + ds
         v = v_new
-        # signal bookkeeping
         if n_groups:
-            front = s + hl
-            in_zone = has_stop & (front > stop) & (s - hl < zend)
-            pending = committed & (front <= stop)
-            occ = np.bincount(grp[(in_zone | pending) & has_stop], minlength=n_groups) > 0
-            ended = signals.step(dt, occ)
-            if ended >= 0:
-                mine = (grp == ended) & ~is_ped & (front <= stop)
-                d_amber = v * v / (2.0 * np.maximum(stop - margin - front, 0.01))
-                committed = np.where(mine, d_amber > B_AMBER, committed)
-            committed &= ~(has_stop & signals.green()[np.maximum(grp, 0)])
-    # poses
-    x, y, h = net.pose(route[None, :], s_hist, lateral[None, :])
-    keep = np.any(np.hypot(x, y) <= E, axis=0) if n else np.zeros(0, dtype=bool)
-    keep_v = np.flatnonzero(keep & (np.arange(n) < n_vehicles))
-    keep_p = np.flatnonzero(keep & (np.arange(n) >= n_vehicles))
+            committed = _update_signals(act, signals, s, v, committed, dt)
+    return s_hist, v_hist, g_hist, interventions
+
+
+def _leaders(net: _Network, act: _Actors, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each actor's nearest actor ahead (in shared or sibling segments): its index, the bumper gap
+    (inf: none), whether there is one, and its position in the follower's route coordinates."""
+    route, hl, ar = act.route, act.hl, np.arange(act.n)
+    # positions of every actor in every other actor's route coordinates
+    k = (net.offs[route][:, 1:] <= s[:, None]).sum(axis=1)
+    seg = net.segs[route, k]
+    local = s - net.offs[route, k]
+    pos = net.seg_off[route[:, None], seg[None, :]] + local[None, :]
+    sib = net.sib_off[route[:, None], seg[None, :]] + local[None, :]
+    sib_ok = (local - hl)[None, :] < net.sib_sep[route[:, None], seg[None, :]]
+    pos = np.where(np.isfinite(pos), pos, np.where(sib_ok, sib, np.nan))
+    pos[ar, ar] = np.nan
+    with np.errstate(invalid="ignore"):
+        ahead = pos > s[:, None]
+    gaps = np.where(ahead, pos - s[:, None] - hl[:, None] - hl[None, :], np.inf)
+    lead = np.argmin(gaps, axis=1)
+    gap = gaps[ar, lead]
+    return lead, gap, np.isfinite(gap), pos[ar, lead]
+
+
+def _idm_acceleration(net: _Network, act: _Actors, s: np.ndarray, v: np.ndarray, lead: np.ndarray,
+                      gap: np.ndarray, has_lead: np.ndarray) -> np.ndarray:
+    """Intelligent Driver Model acceleration towards the curve-limited desired speed, behind the leader."""
+    v_des = np.maximum(np.minimum(act.v0, net.speed_envelope(act.route, s)), 0.5)
+    free = act.a_max * (1.0 - (v / v_des) ** 4)
+    dv = v - v[lead]
+    s_star = act.s0 + np.maximum(0.0, v * act.headway + v * dv / (2.0 * np.sqrt(act.a_max * act.b_comf)))
+    inter = np.where(has_lead, act.a_max * (s_star / np.maximum(gap, 0.05)) ** 2, 0.0)
+    return free - inter
+
+
+def _stop_gaps(act: _Actors, signals: SignalController, ped_group: int, need: np.ndarray, committed: np.ndarray,
+               s: np.ndarray) -> np.ndarray:
+    """Distance of each actor's front to where it must stop: a red signal or its walkway's end (inf: none)."""
+    green = signals.green()
+    front = s + act.hl
+    allowed = np.zeros(act.n, dtype=bool)
+    if signals.num_groups:
+        allowed = green[np.maximum(act.grp, 0)] & act.has_stop
+        if ped_group >= 0:
+            allowed &= ~act.is_ped | (signals.green_left(ped_group) >= need)
+    must_stop = act.has_stop & (front <= act.stop + 1e-6) & ~committed & ~allowed
+    gap_stop = np.where(must_stop, act.stop - act.margin - front, np.inf)
+    return np.where(act.is_ped, np.minimum(gap_stop, act.rlen - act.margin - front), gap_stop)
+
+
+def _brake_for_stops(act: _Actors, acc: np.ndarray, v: np.ndarray, gap_stop: np.ndarray) -> np.ndarray:
+    """``acc`` lowered to the deceleration that stops in time, once that is needed; clipped to the limits."""
+    d_req = v * v / (2.0 * np.maximum(gap_stop, 0.01))
+    active = np.isfinite(gap_stop) & ((d_req >= act.b_start) | (gap_stop < 0.5))
+    acc = np.where(active, np.minimum(acc, -d_req), acc)
+    return np.clip(acc, -act.b_hard, act.a_max)
+
+
+def _advance(act: _Actors, s: np.ndarray, v: np.ndarray, acc: np.ndarray, gap_stop: np.ndarray, lead: np.ndarray,
+             has_lead: np.ndarray, lead_pos: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Distance and new speed of each actor over one step, and how often the safety projection stepped in."""
+    hl = act.hl
+    # ballistic update (stop within the step rather than reverse)
+    v_new = v + acc * dt
+    stops = v_new < 0.0
+    ds = np.where(stops, v * v / (2.0 * np.maximum(-acc, 1e-9)), v * dt + 0.5 * acc * dt * dt)
+    v_new = np.clip(v_new, 0.0, V_MAX)
+    # safety projection: never closer than SAFETY_GAP to the leader, never past a must-stop point
+    hard = np.where(np.isfinite(gap_stop), s + gap_stop + act.margin, np.inf)
+    over_hard = s + ds > hard + 1e-9
+    ds = np.where(over_hard, np.maximum(hard - s, 0.0), ds)
+    v_new = np.where(over_hard, 0.0, v_new)
+    n_over = 0
+    for _ in range(3):
+        limit = np.where(has_lead, lead_pos + ds[lead] - hl - hl[lead] - SAFETY_GAP, np.inf)
+        over = s + ds > limit + 1e-9
+        if not over.any():
+            break
+        n_over += int(np.count_nonzero(over))
+        ds = np.where(over, np.maximum(limit - s, 0.0), ds)
+        v_new = np.where(over, np.minimum(v_new, v_new[lead]), v_new)
+    return ds, v_new, n_over
+
+
+def _update_signals(act: _Actors, signals: SignalController, s: np.ndarray, v: np.ndarray, committed: np.ndarray,
+                    dt: float) -> np.ndarray:
+    """Advance the signals by ``dt`` given which conflict zones are occupied; returns the vehicles
+    committed to pass at amber (those that cannot stop at ``B_AMBER``)."""
+    front = s + act.hl
+    grp, has_stop, stop = act.grp, act.has_stop, act.stop
+    in_zone = has_stop & (front > stop) & (s - act.hl < act.zend)
+    pending = committed & (front <= stop)
+    occ = np.bincount(grp[(in_zone | pending) & has_stop], minlength=signals.num_groups) > 0
+    ended = signals.step(dt, occ)
+    if ended >= 0:
+        mine = (grp == ended) & ~act.is_ped & (front <= stop)
+        d_amber = v * v / (2.0 * np.maximum(stop - act.margin - front, 0.01))
+        committed = np.where(mine, d_amber > B_AMBER, committed)
+    committed &= ~(has_stop & signals.green()[np.maximum(grp, 0)])
+    return committed
+
+
+def _kept_actors(x: np.ndarray, y: np.ndarray, act: _Actors, radius: float, max_pedestrians: int,
+                 rng: np.random.Generator) -> np.ndarray:
+    """Indices of the actors that come within ``radius`` at some frame (at most ``max_pedestrians`` pedestrians)."""
+    n = act.n
+    keep = np.any(np.hypot(x, y) <= radius, axis=0) if n else np.zeros(0, dtype=bool)
+    keep_v = np.flatnonzero(keep & (np.arange(n) < act.n_vehicles))
+    keep_p = np.flatnonzero(keep & (np.arange(n) >= act.n_vehicles))
     idx = np.concatenate([keep_v, keep_p])
-    if len(keep_p) > params.max_pedestrians:
-        drop = rng.choice(len(keep_p), size=len(keep_p) - params.max_pedestrians, replace=False)
+    if len(keep_p) > max_pedestrians:
+        drop = rng.choice(len(keep_p), size=len(keep_p) - max_pedestrians, replace=False)
         idx = np.concatenate([keep_v, np.delete(keep_p, drop)])
-    T = num_frames
-    moving = np.empty((T, len(idx), 7))
+    return idx
+
+
+def _moving_boxes(x: np.ndarray, y: np.ndarray, h: np.ndarray, size: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``(T, len(idx), 7)`` boxes of the actors ``idx`` on the ground, yaw wrapped."""
+    moving = np.empty((x.shape[0], len(idx), 7))
     moving[..., 0], moving[..., 1] = x[:, idx], y[:, idx]
     moving[..., 2] = size[idx, 2] / 2
     moving[..., 3:6] = size[idx]
     moving[..., 6] = wrap_angle(h[:, idx])
-    m_labels = label[idx]
-    m_speeds = v_hist[:, idx]
-
-    # parked vehicles
-    p_boxes, p_labels = _park(layout, params, rng)
-    boxes = np.concatenate([moving, np.broadcast_to(p_boxes[None], (T, len(p_boxes), 7))], axis=1)
-    labels = np.concatenate([m_labels, p_labels])
-    speeds = np.concatenate([m_speeds, np.zeros((T, len(p_labels)))], axis=1)
-    parked = np.concatenate([np.zeros(len(idx), dtype=bool), np.ones(len(p_labels), dtype=bool)])
-    refl = sample_reflectivity(labels, rng)
-    return Traffic(labels=labels, boxes=np.ascontiguousarray(boxes), speeds=speeds, reflectivity=refl, parked=parked,
-                   signal_green=g_hist, safety_interventions=interventions)
+    return moving
 
 
 def _park(layout: RoadLayout, params: TrafficParams, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,6 @@
-"""The perception issue's acceptance figures, measured on the held-out split (``hydra-env eval-zoo``).
+"""Validation AP of detectors and of the fusion path; the zoo's figures on the held-out split (``hydra-env eval-zoo``).
+
+The zoo's acceptance figures:
 
 * local decoding: per sender model, vehicle AP@0.5 of the ego's collaborative path decoding the
   sender's map alone (``local_decode``, through ``adapt``) vs the sender's own boxes, against the GT
@@ -17,11 +19,14 @@ import numpy as np
 from hydra_env.data.synthetic import DatasetConfig, SyntheticDataset
 from hydra_env.metrics import APTable, DetectionAccumulator
 from hydra_env.perception import zoo
-from hydra_env.perception.collaborative import CollaborativeModel, evaluate_fusion, group_samples
-from hydra_env.perception.samples import frame_samples
-from hydra_env.perception.train_config import VAL_DATA_SEED
+from hydra_env.perception.collaborative import CollaborativeModel
+from hydra_env.perception.detector import Detector
+from hydra_env.perception.grid import BEVGrid
+from hydra_env.perception.training.config import VAL_DATA_SEED
+from hydra_env.perception.training.samples import (DetectionSample, GroupSample, adds_objects, frame_samples,
+                                                   group_samples)
 
-__all__ = ["LocalDecodingResult", "fusion_gain", "local_decoding_ap"]
+__all__ = ["LocalDecodingResult", "evaluate_detector", "evaluate_fusion", "fusion_gain", "local_decoding_ap"]
 
 
 @dataclass(frozen=True)
@@ -34,7 +39,32 @@ class LocalDecodingResult:
     local_ap: float | None
 
 
-def _val_views(domain: str, grid, sequences: int, stride: int, max_views: int):  # noqa: ANN001, ANN202
+def evaluate_detector(model: Detector, samples: list[DetectionSample], score_threshold: float = 0.1) -> APTable:
+    """Single-agent AP of ``model`` over ``samples`` (each sample's visible objects are the GT)."""
+    acc = DetectionAccumulator()
+    for s in samples:
+        d = model.detect(s.points, score_threshold)
+        acc.add_frame(d.boxes, d.scores, d.labels, s.boxes, s.labels)
+    return acc.table()
+
+
+def evaluate_fusion(model: CollaborativeModel, groups: Sequence[GroupSample], num_collaborators: int | None = None,
+                    only_adding: bool = False) -> tuple[APTable, APTable]:
+    """(ego alone with its own head, ego + collaborators through fusion) AP on each group's fused GT;
+    ``only_adding`` keeps the groups where collaborators see objects the ego cannot."""
+    alone, fused = DetectionAccumulator(), DetectionAccumulator()
+    for g in (g for g in groups if adds_objects(g) or not only_adding):
+        maps = [model.detector.encode(v.points) for v in g.views]
+        k = len(maps) - 1 if num_collaborators is None else min(num_collaborators, len(maps) - 1)
+        d0 = model.detector.decode(maps[0])
+        d1 = model.fuse(maps[0], maps[1:1 + k], g.rel_poses[:k])
+        alone.add_frame(d0.boxes, d0.scores, d0.labels, g.boxes, g.labels)
+        fused.add_frame(d1.boxes, d1.scores, d1.labels, g.boxes, g.labels)
+    return alone.table(), fused.table()
+
+
+def _val_views(domain: str, grid: BEVGrid, sequences: int, stride: int, max_views: int) -> list[DetectionSample]:
+    """At most ``max_views`` single-agent views of the held-out split in ``domain``."""
     ds = SyntheticDataset(DatasetConfig(seed=VAL_DATA_SEED, num_sequences=sequences, num_frames=30, domains=(domain,)))
     views = []
     for s in range(sequences):

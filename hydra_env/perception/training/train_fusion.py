@@ -2,9 +2,9 @@
 
 Why frozen: the H_P collaborators run the very same detector as the ego, so the single-agent
 boxes they send (and every zoo card's single-agent AP) stay exactly as shipped, and each agent's
-map of a frame is computed once (:mod:`hydra_env.perception.fusion_data`). A step then costs the
+map of a frame is computed once (:mod:`hydra_env.perception.training.fusion_data`). A step then costs the
 fusion net and the head only, so tens of thousands of groups fit in the time the joint training
-of :func:`hydra_env.perception.collaborative.train_collaborative` spends on 800 steps.
+of :func:`hydra_env.perception.training.train_collaborative.train_collaborative` spends on 800 steps.
 
 What a step trains on (the measured weaknesses of the 800-step joint model, see
 ``docs/benchmarks.md``): groups of the ego alone (so the fused path alone stays as good as the
@@ -33,14 +33,15 @@ from tqdm.auto import tqdm
 
 from hydra_env.data.synthetic import DatasetConfig
 from hydra_env.metrics import APTable, DetectionAccumulator
-from hydra_env.perception.collaborative import CollaborativeModel, foreground_target, perturb_poses
+from hydra_env.perception import zoo
+from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.fusion import foreground_loss
-from hydra_env.perception.fusion_data import (CachedFrame, FusionGroup, cache_frames, draw_groups, group_truth,
-                                              member_boxes, relative_poses)
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
-from hydra_env.perception.train_config import FUSION_HEAD_LR_SCALE, FUSION_RESIDUAL, TRAIN_DATA_SEED, VAL_DATA_SEED
+from hydra_env.perception.training.config import FUSION_HEAD_LR_SCALE, FUSION_RESIDUAL, TRAIN_DATA_SEED, VAL_DATA_SEED
+from hydra_env.perception.training.fusion_data import (CachedFrame, FusionGroup, cache_frames, draw_groups, group_truth,
+                                                       member_boxes, relative_poses)
+from hydra_env.perception.training.train_collaborative import foreground_target, perturb_poses
 from hydra_env.perception.types import Detections
-from hydra_env.perception.zoo import write_atomic
 
 __all__ = ["FusionTrainConfig", "evaluate_groups", "fusion_batch_loss", "fusion_options_of", "train_fusion"]
 
@@ -171,8 +172,8 @@ def _save_checkpoint(run: Path, model: CollaborativeModel, optim: torch.optim.Op
         for key, value in group.items():
             if torch.is_tensor(value):
                 tensors[f"optim.{i}.{key}"] = value.detach().contiguous().reshape(value.shape)
-    write_atomic(weights, save(tensors))
-    write_atomic(state_path, json.dumps({"step": step, "elapsed_s": elapsed, "rng": rng.bit_generator.state}).encode())
+    zoo.write_atomic(weights, save(tensors))
+    zoo.write_atomic(state_path, json.dumps({"step": step, "elapsed_s": elapsed, "rng": rng.bit_generator.state}).encode())
 
 
 def _load_checkpoint(run: Path, model: CollaborativeModel, optim: torch.optim.Optimizer,
@@ -201,8 +202,6 @@ def fusion_options_of(cfg: FusionTrainConfig) -> dict:
 
 def build_model(cfg: FusionTrainConfig, zoo_dir: str | None = None) -> CollaborativeModel:
     """The collaborative model on the frozen zoo detector ``cfg.base``, fusion options from ``cfg``."""
-    from hydra_env.perception import zoo
-
     model = CollaborativeModel(zoo.load(cfg.base, zoo_dir), fusion_options_of(cfg))
     model.detector.requires_grad_(False)
     return model

@@ -21,23 +21,15 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
-from hydra_env.metrics import APTable, DetectionAccumulator
+from hydra_env.metrics import APTable
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.grid import BEVGrid
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
-from hydra_env.perception.samples import DetectionSample, augment, collect_samples
-from hydra_env.perception.train_config import TRAIN_DATA_SEED, VAL_DATA_SEED, TrainConfig
+from hydra_env.perception.training.config import TrainConfig
+from hydra_env.perception.training.evaluate import evaluate_detector
+from hydra_env.perception.training.samples import DetectionSample, augment, collect_samples
 
-__all__ = ["TrainConfig", "train_detector", "evaluate_detector", "TRAIN_DATA_SEED", "VAL_DATA_SEED"]
-
-def evaluate_detector(model: Detector, samples: list[DetectionSample], score_threshold: float = 0.1) -> APTable:
-    """Single-agent AP of ``model`` over ``samples`` (each sample's visible objects are the GT)."""
-    acc = DetectionAccumulator()
-    for s in samples:
-        d = model.detect(s.points, score_threshold)
-        acc.add_frame(d.boxes, d.scores, d.labels, s.boxes, s.labels)
-    return acc.table()
-
+__all__ = ["train_detector"]
 
 def _batch(samples: list[DetectionSample], idx: np.ndarray, rng: np.random.Generator, grid: BEVGrid,
            feature_grid: BEVGrid) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:

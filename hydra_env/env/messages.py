@@ -1,0 +1,187 @@
+"""The env's action-independent messages, computed once per frame and cached.
+
+For every (frame, agent, model, domain) the env needs the agent's scan, its detector's message
+(feature map + boxes), the ego's local decoding of that map (B_pred) and which objects the scan
+hits. None of it depends on actions, so :class:`MessageCache` computes each on first use and
+keeps it in a bounded LRU (:class:`~hydra_env.env.cache.LRUCache`), whose size and memory are
+reported in ``stats``. Each scan is ray-cast once: its points (for the detector) and its hit
+counts (for the ground truth) are derived together and cached as one :class:`ScanProducts`.
+
+Agents are named here by their *agent index*, their row in the frame's agent arrays (0 is the
+ego; :meth:`hydra_env.data.frame.Frame.agent_index` maps a world id to it).
+
+Cached arrays of ``OFFHEAP_MIN_BYTES`` or more get a memory map of their own, so that evicting a
+feature map returns its pages to the OS instead of leaving a hole in the malloc heap, which made a
+churn soak's RSS 2.0 GB and growing for ``cache_mb=1024`` (see docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from hydra_env.data.frame import Frame, FrameSource, count_hits
+from hydra_env.env.cache import LRUCache
+from hydra_env.env.types import EGO_INDEX, Message
+from hydra_env.perception import zoo
+from hydra_env.perception.adapt import adapt_to
+from hydra_env.perception.detector import Detector
+from hydra_env.perception.grid import base_frame_points, crop_to_range
+from hydra_env.perception.types import Detections, ModelInfo
+from hydra_env.runtime import HEAP_SLACK, HeapTrimmer
+
+__all__ = ["OFFHEAP_MIN_BYTES", "STAGE1_ENTRIES", "Member", "MessageCache", "ScanProducts"]
+
+STAGE1_ENTRIES = 1024
+"""Stage-1 results kept (a few kB each, in their own LRU: noisy poses miss, and their entries must
+not evict the feature maps)."""
+
+OFFHEAP_MIN_BYTES = 256 * 2**10
+"""Cached arrays at least this large get a memory map of their own (feature maps, point clouds,
+adapted maps: 0.3-8 MB); smaller ones (boxes, hit counts, truth) stay in the heap, where they are
+too small to fragment it."""
+
+Member = tuple[int, str, str]
+"""An intermediate collaborator of stage 1: ``(agent index, model, domain)``."""
+
+
+@dataclass(frozen=True, eq=False)
+class ScanProducts:
+    """What the env keeps of one LiDAR scan: both products of a single ray cast."""
+
+    points: np.ndarray  # (P, 4) base-frame points, cropped to the shared detection range
+    hit_counts: np.ndarray  # (N,) points on each object of the frame (object order of the frame)
+
+
+class MessageCache:
+    """Scans, messages, local decodings and hit counts of a frame source, cached.
+
+    ``ego_model`` names the zoo model whose collaborative path (fusion net + fused head) the ego
+    runs; other models load from the zoo on first use. All models run in eval mode, no autograd.
+    After each miss of either cache, ``heap_trimmer`` returns the malloc heap's free pages when
+    the RSS beyond the caches' bytes has grown by ``heap_slack`` since its last trim (None: never;
+    see :mod:`hydra_env.runtime`).
+    """
+
+    def __init__(self, source: FrameSource, ego_model: str = "pp-d0-s0", cache_entries: int = 4096,
+                 zoo_dir: str | None = None, score_threshold: float = 0.1, cache_mb: float | None = 1024.0,
+                 heap_slack: int | None = HEAP_SLACK) -> None:
+        self.source = source
+        self.zoo_dir = zoo_dir
+        self.score_threshold = score_threshold
+        self.collaborative = zoo.load_collaborative(ego_model, zoo_dir)
+        self.ego_info: ModelInfo = self.collaborative.info
+        self._models: dict[str, Detector] = {ego_model: self.collaborative.detector}
+        self.heap_trimmer = HeapTrimmer(heap_slack)
+        self.cache = LRUCache(cache_entries, None if cache_mb is None else int(cache_mb * 2**20),
+                              offheap_min_bytes=OFFHEAP_MIN_BYTES, on_miss=self._after_miss)
+        self.stage1_cache = LRUCache(min(cache_entries, STAGE1_ENTRIES), offheap_min_bytes=OFFHEAP_MIN_BYTES,
+                                     on_miss=self._after_miss)
+
+    def _after_miss(self) -> None:
+        """Trim the heap if the memory outside both caches has crept up (see ``heap_trimmer``)."""
+        self.heap_trimmer.check(self.cache.stats.nbytes + self.stage1_cache.stats.nbytes)
+
+    # -- models -----------------------------------------------------------------------------
+    def model(self, name: str) -> Detector:
+        """The zoo detector ``name`` (loaded once)."""
+        if name not in self._models:
+            self._models[name] = zoo.load(name, self.zoo_dir)
+        return self._models[name]
+
+    def model_info(self, name: str) -> ModelInfo:
+        """Metadata of zoo model ``name`` (from its card: the weights need not be loaded)."""
+        if name in self._models:
+            return self._models[name].info
+        return zoo.card(name, self.zoo_dir).info
+
+    # -- per frame --------------------------------------------------------------------------
+    def truth(self, sequence: int, index: int) -> Frame:
+        """Objects, agents and true poses of a frame (no scans)."""
+        return self.cache.get(("truth", sequence, index), lambda: self.source.truth(sequence, index))
+
+    def scan(self, sequence: int, index: int, agent_index: int, domain: str) -> ScanProducts:
+        """Points and hit counts of the agent's ``domain`` scan, from one ray cast."""
+        return self.cache.get(("scan", sequence, index, agent_index, domain),
+                              lambda: self._cast(sequence, index, agent_index, domain))
+
+    def _cast(self, sequence: int, index: int, agent_index: int, domain: str) -> ScanProducts:
+        """Ray-cast the scan and derive both of its products."""
+        scan = self.source.scan(sequence, index, agent_index, domain)
+        truth = self.truth(sequence, index)
+        points = crop_to_range(base_frame_points(scan.points, truth.agent_sensor_heights[agent_index]),
+                               self.ego_info.feature_grid)
+        return ScanProducts(points, count_hits(truth.object_ids, scan.hit_ids))
+
+    def points(self, sequence: int, index: int, agent_index: int, domain: str) -> np.ndarray:
+        """Base-frame points of the agent's scan (cropped to the shared detection range)."""
+        return self.scan(sequence, index, agent_index, domain).points
+
+    def hit_counts(self, sequence: int, index: int, agent_index: int, domain: str) -> np.ndarray:
+        """``(N,)`` points of the scan on each object of the frame (object order of the frame)."""
+        return self.scan(sequence, index, agent_index, domain).hit_counts
+
+    @torch.no_grad()
+    def message(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> Message:
+        """The message of the agent running ``model`` on its ``domain`` scan."""
+        def compute() -> Message:
+            det = self.model(model)
+            features = det.encode(self.points(sequence, index, agent_index, domain))
+            return Message(features, det.decode(features, self.score_threshold), det.info)
+
+        return self.cache.get(("message", sequence, index, agent_index, model, domain), compute)
+
+    @torch.no_grad()
+    def local_decoding(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> Detections:
+        """B_pred: the ego's collaborative path on that message's map alone (through ``adapt``)."""
+        def compute() -> Detections:
+            msg = self.message(sequence, index, agent_index, model, domain)
+            return self.collaborative.local_decode(msg.features, msg.info, self.score_threshold)
+
+        return self.cache.get(("local", sequence, index, agent_index, model, domain), compute)
+
+    @torch.no_grad()
+    def adapted(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> torch.Tensor:
+        """The message's map resampled to the ego's grid and channels (what a naive ego fuses)."""
+        msg = self.message(sequence, index, agent_index, model, domain)
+        if msg.info.feature_channels == self.ego_info.feature_channels and msg.info.feature_grid == self.ego_info.feature_grid:
+            return msg.features  # same shape: adapt is the identity, nothing to cache twice
+
+        def compute() -> torch.Tensor:
+            msg = self.message(sequence, index, agent_index, model, domain)
+            return adapt_to(msg.features, msg.info, self.ego_info)
+
+        return self.cache.get(("adapted", sequence, index, agent_index, model, domain), compute)
+
+    def ego_message(self, sequence: int, index: int, domain: str) -> Message:
+        """The ego's own message (its detector on its ``domain`` scan)."""
+        return self.message(sequence, index, EGO_INDEX, self.ego_info.name, domain)
+
+    @torch.no_grad()
+    def stage1(self, sequence: int, index: int, domain: str, members: Sequence[Member],
+               poses: np.ndarray) -> Detections:
+        """Intermediate fusion of the ego's map with ``members`` placed at ``poses`` ``(M, 3)`` (ego
+        frame). Cached on the exact pose values: a frame replayed with the same routes and poses
+        (clean or fixed-bias noise, as when training a router) is fused once."""
+        poses = np.ascontiguousarray(poses, dtype=np.float64)
+        key = ("stage1", sequence, index, domain, tuple(members), poses.tobytes())
+        return self.stage1_cache.get(key, lambda: self._fuse(sequence, index, domain, members, poses))
+
+    @torch.no_grad()
+    def ego_alone(self, sequence: int, index: int, domain: str) -> Detections:
+        """Stage 1 with no intermediate collaborator: the ego's own detector (its message's boxes).
+
+        Nothing is fused, so the ego decodes its map with the head its detector was trained with,
+        as the paper's no-fusion and late-fusion baselines do; the fused path alone measured 0.03-0.05
+        AP@0.5 below it (``docs/benchmarks.md``), and routing the ego alone through it made LATE and
+        no fusion look worse than they are."""
+        return self.ego_message(sequence, index, domain).detections
+
+    def _fuse(self, sequence: int, index: int, domain: str, members: Sequence[Member], poses: np.ndarray) -> Detections:
+        """The ego's collaborative path over its own map and ``members``' adapted maps at ``poses``."""
+        ego_features = self.ego_message(sequence, index, domain).features
+        maps = [self.adapted(sequence, index, a, m, d) for a, m, d in members]
+        return self.collaborative.fuse(ego_features, maps, poses, self.score_threshold)

@@ -1,0 +1,12 @@
+"""Training and evaluation of the perception models, kept apart from the models themselves.
+
+The runtime (env, bench) imports only the models (:mod:`~hydra_env.perception.detector`,
+:mod:`~hydra_env.perception.collaborative`, :mod:`~hydra_env.perception.zoo`); what only training
+needs (synthetic sample generation, metrics, progress bars) is imported here:
+
+* :mod:`.config` - run arguments and dataset seeds (torch-free, for the CLI's ``--help``);
+* :mod:`.samples` - single-agent and group samples cut from synthetic frames;
+* :mod:`.fusion_data` - cached feature maps of whole frames and groups drawn from them;
+* :mod:`.train_detector`, :mod:`.train_collaborative`, :mod:`.train_fusion` - the training loops;
+* :mod:`.evaluate` - validation AP of detectors and of the fusion path.
+"""

@@ -1,0 +1,156 @@
+"""Import layering: running a model imports no training code, importing ``Detections`` changes no
+process setting, and ``hydra_env``'s module-level imports form no cycle."""
+
+from __future__ import annotations
+
+import ast
+import json
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, run_in_fresh_process
+
+PACKAGE = ROOT / "hydra_env"
+
+TRAINING_ONLY = ("hydra_env.data.synthetic", "hydra_env.world", "hydra_env.metrics", "tqdm",
+                 "hydra_env.perception.training")
+"""Module prefixes that only data generation and training need."""
+
+
+def _loaded_after(statement: str, prefixes: tuple[str, ...]) -> list[str]:
+    """Modules starting with one of ``prefixes`` in ``sys.modules`` of a fresh interpreter after ``statement``."""
+    code = (f"{statement}; import json; "
+            f"print(json.dumps(sorted(m for m in sys.modules if m.startswith({prefixes!r}))))")
+    return json.loads(run_in_fresh_process(code, "0"))
+
+
+@pytest.fixture(scope="module")
+def loaded_by_torch() -> set[str]:
+    """What ``import torch`` itself loads of those (``torch.hub`` imports tqdm)."""
+    return set(_loaded_after("import torch", TRAINING_ONLY))
+
+
+@pytest.mark.parametrize("module", ["hydra_env.perception.detector", "hydra_env.perception.collaborative",
+                                    "hydra_env.perception.zoo"])
+def test_importing_a_model_imports_no_data_generation_metrics_or_tqdm(module: str, loaded_by_torch: set[str]) -> None:
+    assert set(_loaded_after(f"import torch, {module}", TRAINING_ONLY)) == loaded_by_torch
+
+
+def test_loading_the_zoo_models_imports_no_training_code(loaded_by_torch: set[str]) -> None:
+    statement = ("import torch; from hydra_env.perception import zoo; zoo.load_collaborative('pp-d0-s0'); "
+                 "[zoo.load(n) for n in zoo.available()]")
+    assert set(_loaded_after(statement, TRAINING_ONLY)) == loaded_by_torch
+
+
+def test_the_env_imports_no_training_code() -> None:
+    assert _loaded_after("import hydra_env.env.parallel_env", ("hydra_env.perception.training",)) == []
+
+
+def test_importing_detections_leaves_the_allocator_and_torch_alone() -> None:
+    # a 16 MB malloc is served by mmap under glibc's defaults, from the heap once tuned (threshold 32 MB)
+    code = ("import ctypes, hydra_env.perception.types, hydra_env.runtime as r; "
+            "libc = ctypes.CDLL(None); libc.malloc.restype = ctypes.c_void_p; before = r.heap_stats(); "
+            "p = libc.malloc(16 * 2**20); after = r.heap_stats(); libc.free(ctypes.c_void_p(p)); "
+            "mapped = None if before is None else after['mmapped'] - before['mmapped'] >= 16 * 2**20; "
+            "print(json.dumps([r.allocator_tuned(), 'torch' in sys.modules, mapped]))")
+    tuned, torch_loaded, mapped = json.loads(run_in_fresh_process("import json; " + code, "0"))
+    assert not tuned and not torch_loaded
+    assert mapped in (True, None)  # True: glibc's default threshold still applies; None: no mallinfo2
+
+
+def test_tune_allocator_is_what_changes_the_threshold() -> None:
+    code = ("import ctypes, json, hydra_env.runtime as r; tuned = r.tune_allocator(); "
+            "libc = ctypes.CDLL(None); libc.malloc.restype = ctypes.c_void_p; before = r.heap_stats(); "
+            "p = libc.malloc(16 * 2**20); after = r.heap_stats(); libc.free(ctypes.c_void_p(p)); "
+            "print(json.dumps([tuned, None if before is None else after['mmapped'] - before['mmapped'] >= 16 * 2**20]))")
+    tuned, mapped = json.loads(run_in_fresh_process(code, "0"))
+    if not tuned or mapped is None:
+        pytest.skip("needs glibc with mallopt and mallinfo2")
+    assert mapped is False
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imports(path: Path, name: str, modules: set[str], everywhere: bool) -> set[str]:
+    """The ``hydra_env`` modules ``path`` imports: at module level (``if TYPE_CHECKING`` blocks left
+    out), or ``everywhere`` (inside functions too)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    tree = ast.parse(path.read_text())
+    nodes: list[ast.AST] = list(ast.walk(tree)) if everywhere else []
+
+    def module_level(body: list[ast.stmt]) -> None:
+        for node in body:
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+                module_level(node.orelse)
+            elif isinstance(node, (ast.Import, ast.ImportFrom)):
+                nodes.append(node)
+            elif isinstance(node, (ast.If, ast.Try, ast.With)):
+                for block in (node.body, getattr(node, "orelse", []), getattr(node, "finalbody", []),
+                              *(h.body for h in getattr(node, "handlers", []))):
+                    module_level(block)
+
+    if not everywhere:
+        module_level(tree.body)
+    out: set[str] = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                kept = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*kept, base] if base else kept)
+            out.add(base)
+            out.update(f"{base}.{a.name}" for a in node.names)
+    return {m for m in out if m in modules}
+
+
+def _import_graph(everywhere: bool) -> dict[str, set[str]]:
+    """Module -> the ``hydra_env`` modules (and their parent packages, which an import runs first) it
+    imports; a module's own parent packages are left out (importing them is no cycle)."""
+    paths = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+    modules = set(paths)
+    graph = {}
+    for name, path in paths.items():
+        edges = set()
+        for target in _imports(path, name, modules, everywhere):
+            parts = target.split(".")
+            edges.update(".".join(parts[:i]) for i in range(1, len(parts) + 1))
+        graph[name] = {t for t in edges & modules if t != name and not name.startswith(t + ".")}
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One cycle (as a path back to its start) per back edge of a depth-first walk."""
+    state: dict[str, int] = {}
+    cycles: list[list[str]] = []
+
+    def walk(node: str, stack: list[str]) -> None:
+        state[node] = 1
+        stack.append(node)
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == 1:
+                cycles.append(stack[stack.index(nxt):] + [nxt])
+            elif nxt not in state:
+                walk(nxt, stack)
+        stack.pop()
+        state[node] = 2
+
+    for node in sorted(graph):
+        if node not in state:
+            walk(node, [])
+    return cycles
+
+
+def test_hydra_env_module_level_imports_have_no_cycle() -> None:
+    graph = _import_graph(everywhere=False)
+    assert "hydra_env.perception.collaborative" in graph["hydra_env.perception.zoo"]
+    assert _cycles(graph) == []
+
+
+def test_no_cycle_even_through_imports_inside_functions() -> None:
+    """The zoo <-> collaborative and storage <-> synthetic cycles went through function-level imports."""
+    assert _cycles(_import_graph(everywhere=True)) == []
