@@ -286,3 +286,69 @@ def test_configs_validate_and_name_the_field():
     with pytest.raises(ValueError, match=r"CoAlignConfig\.yaw_free_labels"):
         CoAlignConfig(yaw_free_labels=[1])  # type: ignore[arg-type]
     assert AGPGOConfig().solver.kernel == "cauchy" and CoAlignConfig().solver.kernel == "none"
+
+
+# ---------------------------------------------------------------------------------------------
+# Headings modulo pi (a detector's flipped vehicle is an ambiguity of the box, not a pose error)
+# ---------------------------------------------------------------------------------------------
+
+
+def _flipped_scene(seed: int):
+    """``_coalign_scene`` with every second vehicle or truck of every agent seen heading backwards."""
+    anchors, late, truth = _coalign_scene(seed)
+    flipped = []
+    for d, p in late:
+        b = d.boxes.copy()
+        headed = np.flatnonzero(d.labels != 1)
+        b[headed[::2], 6] = wrap_angle(b[headed[::2], 6] + np.pi)
+        flipped.append((Detections(b, d.scores, d.labels), p))
+    return anchors, flipped, truth
+
+
+def test_wrap_axial_by_hand():
+    from hydra_env.collab.pose_graph import wrap_axial
+
+    got = wrap_axial(np.array([0.0, np.pi, -np.pi, np.pi / 2 + 0.1, 3.0, 2 * np.pi + 0.2, -0.3]))
+    np.testing.assert_allclose(got, [0.0, 0.0, 0.0, -np.pi / 2 + 0.1, 3.0 - np.pi, 0.2, -0.3], atol=1e-12)
+
+
+def test_coalign_with_flipped_vehicles_recovers_truth():
+    anchors, late, truth = _flipped_scene(0)
+    res = coalign(anchors, late)
+    assert not res.abandoned and res.corrected.all() and res.iterations >= 1
+    np.testing.assert_allclose(res.poses[:, :2], truth[:, :2], atol=1e-6)
+    np.testing.assert_allclose(wrap_angle(res.poses[:, 2] - truth[:, 2]), 0.0, atol=1e-8)
+
+
+def test_coalign_full_circle_rule_abandons_flipped_vehicles():
+    # CoAlign's own rule (axial_labels=()) reads half the landmarks as unstable: what our detectors' pi flips did.
+    anchors, late, _ = _flipped_scene(0)
+    res = coalign(anchors, late, CoAlignConfig(axial_labels=()))
+    assert res.abandoned and "unstable yaw" in res.reason
+    np.testing.assert_array_equal(res.poses, reported_poses(late))
+
+
+def test_coalign_guard_still_sees_truly_unstable_yaw_modulo_pi():
+    # A 90 deg error is not a flip: the guard still abandons (test_coalign_unstable_yaw_guard with the default).
+    anchors, late, _ = _coalign_scene(5)
+    off = [(Detections(np.c_[d.boxes[:, :6], wrap_angle(d.boxes[:, 6] + np.pi / 2)], d.scores, d.labels), p)
+           for d, p in late]
+    assert coalign(anchors, off).abandoned
+
+
+def test_axial_edge_residual_is_zero_for_a_flipped_measurement():
+    from hydra_env.collab.pose_graph import PoseGraph, edge_residuals
+
+    kw = dict(agent_poses=np.zeros((1, 3)), agent_fixed=np.ones(1, bool), landmark_poses=np.array([[5.0, 1.0, 0.4]]),
+              landmark_fixed=np.ones(1, bool), edge_agent=np.zeros(1, np.int64), edge_landmark=np.zeros(1, np.int64),
+              measurements=np.array([[5.0, 1.0, 0.4 - np.pi]]), information=np.eye(3)[None])
+    np.testing.assert_allclose(edge_residuals(PoseGraph(**kw)), [[0.0, 0.0, np.pi]], atol=1e-12)  # wrapped to +pi
+    np.testing.assert_allclose(edge_residuals(PoseGraph(**kw, axial_edges=np.ones(1, bool))), [[0.0, 0.0, 0.0]],
+                               atol=1e-12)
+    with pytest.raises(ValueError, match="axial_edges"):
+        PoseGraph(**kw, axial_edges=np.ones(2, bool))
+
+
+def test_coalign_axial_labels_validated():
+    with pytest.raises(ValueError, match=r"CoAlignConfig\.axial_labels"):
+        CoAlignConfig(axial_labels=[0, 2])

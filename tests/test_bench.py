@@ -28,6 +28,17 @@ def test_parse_policy() -> None:
         parse_policy("no.such.module:Thing").build()
 
 
+def test_ablation_reads_no_classifier_both_ways() -> None:
+    from hydra_env import Alignment, Route
+    from hydra_env.bench.experiments import EXPERIMENTS
+
+    cells = EXPERIMENTS["ablation"].policies
+    assert {"late", "late_agpgo", "intermediate", "intermediate_agpgo", "hydra_noalign", "hydra"} == set(cells)
+    policy = parse_policy("intermediate_agpgo").build()
+    assert policy.fixed_route == Route.INTERMEDIATE and policy.alignment == Alignment.AG_PGO
+    assert parse_policy("intermediate").build().alignment == Alignment.NONE
+
+
 def test_short_bench_run_writes_tables_and_hydra_routes_by_kind(tmp_path: Path) -> None:
     jobs = build_jobs(["latent"], ["late", "hydra(alignment=0)"], [0.0], seeds=2, frames=4)
     results = run_jobs(jobs, workers=1)

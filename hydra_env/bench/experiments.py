@@ -2,8 +2,9 @@
 
 * ``main``: the architecture and latent tables, clean and at noise 0.4 (the default run);
 * ``noise``: AP vs pose noise (0, 0.2, 0.4, 0.6) on ``latent`` (the paper's noise figure);
-* ``ablation``: domain classifier on/off x AG-PGO on/off at noise 0.4 on ``arch`` (classifier off
-  = every agent LATE, the safe choice without a classifier);
+* ``ablation``: domain classifier on/off x AG-PGO on/off at noise 0.4 on ``arch``; "classifier off"
+  read both ways: every agent LATE (the safe choice without a classifier) and every agent
+  INTERMEDIATE (the metadata-blind default a hybrid pipeline falls back to);
 * ``scalability``: HyDRA and late fusion with 1..8 H_P collaborators: AP and per-step time;
 * ``threshold``: HyDRA over a sweep of ``tau`` (and ``sigma``): AP and routing accuracy;
 * ``churn``: every policy on the ``churn`` preset;
@@ -56,7 +57,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                        "architecture and latent tables, clean and sigma 0.4"),
     "noise": Experiment("noise", ("latent",), ("no_fusion", "late", "intermediate", "coalign", "hydra"),
                         (0.0, 0.2, 0.4, 0.6), 5, 1, 20, "AP vs pose noise"),
-    "ablation": Experiment("ablation", ("arch",), ("late", "late_agpgo", "hydra_noalign", "hydra"), (0.4,), 5, 1, 20,
+    "ablation": Experiment("ablation", ("arch",), ("late", "late_agpgo", "intermediate", "intermediate_agpgo",
+                                                         "hydra_noalign", "hydra"), (0.4,), 5, 1, 20,
                            "classifier x AG-PGO at sigma 0.4"),
     "scalability": Experiment("scalability", ("scalability",), ("late", "hydra"), (0.0,), 5, 1, 15,
                               "1..8 H_P collaborators: AP and per-step time"),

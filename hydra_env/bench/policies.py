@@ -52,9 +52,11 @@ POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
     "hydra_noalign": ("policies.hydra:HyDRA", {"alignment": 0}),
     "hydra_smooth": ("policies.hydra:HyDRA", {"smoothing": True}),
     "late_agpgo": ("baselines.simple:LateFusion", {"alignment": 2}),
+    "intermediate_agpgo": ("baselines.simple:IntermediateFusion", {"alignment": 2}),
     "learned": ("policies.learned_router:LearnedRouter", {}),
 }
-"""Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells;
+"""Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells, and
+``intermediate`` / ``intermediate_agpgo`` its other reading of "no classifier" (everyone INTERMEDIATE);
 ``learned`` is the shipped PPO router (``policies/weights/router-churn``)."""
 
 ENTRY_POINT_GROUP = "hydra_env.policies"

@@ -12,7 +12,11 @@ is a collaborator's pose ``(x, y, yaw)`` in the ego frame.
   one edge per kept box with identity information (CoAlign without its uncertainty head); no robust
   kernel by default, as CoAlign. Abandoned (reported poses kept) with fewer than ``min_landmarks``
   landmarks or when at least ``max_unstable_fraction`` of them have a yaw spread above
-  ``yaw_var_threshold`` (CoAlign's guards).
+  ``yaw_var_threshold`` (CoAlign's guards). Vehicles' and trucks' headings (``axial_labels``) are
+  compared modulo pi in that guard, in the landmark's initial yaw and in the edge residual
+  (``PoseGraph.axial_edges``): our heads flip some vehicles by pi, which CoAlign's full-circle rule
+  (``axial_labels=()``) reads as unstable yaw, abandoning 65 % of the bench's frames (held-out
+  worlds 7001-7005, latent, sigma 0); modulo pi it runs in all of them.
 * :func:`ag_pgo` (the paper, Sec. AG-PGO): stage-1 boxes are *fixed* anchors; only the LATE agents'
   poses are variable. Per agent, its boxes projected with its current pose are matched one-to-one to
   anchors of the same class (Hungarian on centre distance, gated by ``match_distance`` and, for
@@ -87,7 +91,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from hydra_env.checks import check_field
-from hydra_env.collab.pose_graph import PoseGraph, PoseGraphConfig, PoseGraphResult, solve_pose_graph
+from hydra_env.collab.pose_graph import PoseGraph, PoseGraphConfig, PoseGraphResult, solve_pose_graph, wrap_axial
 from hydra_env.geometry.transforms import transform_boxes, wrap_angle
 from hydra_env.perception.types import Detections
 
@@ -122,10 +126,16 @@ class CoAlignConfig:
     max_unstable_fraction: float = 0.5  # abandon when at least this fraction of landmarks is unstable
     min_score: float = 0.2  # boxes below are not used
     yaw_free_labels: tuple[int, ...] = (1,)  # labels whose box yaw carries no information (pedestrians)
+    axial_labels: tuple[int, ...] = (0, 2)
+    """Labels whose heading is compared modulo pi in the yaw guard, the landmark's initial yaw and the
+    edge residual (vehicles, trucks): a detector's pi flip is an ambiguity of the box, not a pose error.
+    ``()`` is CoAlign's full-circle rule, which abandons most frames of our detectors."""
     solver: PoseGraphConfig = field(default_factory=lambda: PoseGraphConfig(max_iterations=1000, kernel="none"))
 
     def __post_init__(self) -> None:
         c = "CoAlignConfig"
+        ok = isinstance(self.axial_labels, tuple) and all(isinstance(v, int) for v in self.axial_labels)
+        check_field(ok, c, "axial_labels", self.axial_labels, "a tuple of int labels")
         check_field(_number(self.cluster_distance, 0.0, strict=True), c, "cluster_distance", self.cluster_distance,
                     "a finite number > 0")
         check_field(isinstance(self.min_landmarks, int) and self.min_landmarks >= 1, c, "min_landmarks",
@@ -387,7 +397,8 @@ def coalign(ego: Detections, agents: Sequence[tuple[Detections, np.ndarray]],
         agent_fixed=np.r_[True, np.zeros(len(members), dtype=bool)],
         landmark_poses=init, landmark_fixed=np.zeros(n_landmarks, dtype=bool),
         edge_agent=slot[owner], edge_landmark=landmark, measurements=local[:, [0, 1, 6]],
-        information=_information(np.ones(len(owner)), labels, cfg.yaw_free_labels))
+        information=_information(np.ones(len(owner)), labels, cfg.yaw_free_labels),
+        axial_edges=np.isin(labels, cfg.axial_labels))
     res = solve_pose_graph(graph, cfg.solver)
     if res.degenerate:
         return abandon(f"degenerate graph: {res.reason}", n_landmarks, graph.n_edges)
@@ -456,14 +467,23 @@ def _ego_component(owner: np.ndarray, local: np.ndarray, labels: np.ndarray, wor
 
 def _landmark_init(world: np.ndarray, landmark: np.ndarray, labels: np.ndarray, n_landmarks: int,
                    cfg: CoAlignConfig) -> tuple[np.ndarray, float]:
-    """Landmark initial poses (mean centre, circular mean yaw) and the fraction with unstable yaw."""
+    """Landmark initial poses (mean centre, circular mean yaw) and the fraction with unstable yaw.
+
+    For ``axial_labels`` the mean is of the heading's axis (the circular mean of twice the yaw, halved)
+    and the spread is taken modulo pi, so a landmark seen once as ``yaw`` and once as ``yaw + pi`` is stable."""
     count = np.bincount(landmark, minlength=n_landmarks).astype(np.float64)
     x = np.bincount(landmark, weights=world[:, 0], minlength=n_landmarks) / count
     y = np.bincount(landmark, weights=world[:, 1], minlength=n_landmarks) / count
-    yaw = np.arctan2(np.bincount(landmark, weights=np.sin(world[:, 6]), minlength=n_landmarks),
-                     np.bincount(landmark, weights=np.cos(world[:, 6]), minlength=n_landmarks))
-    spread = np.bincount(landmark, weights=wrap_angle(world[:, 6] - yaw[landmark]) ** 2,
-                         minlength=n_landmarks) / count
+    axial_box = np.isin(labels, cfg.axial_labels)
+    factor = np.where(axial_box, 2.0, 1.0)  # boxes of one landmark share its label
+    axial = np.zeros(n_landmarks, dtype=bool)
+    axial[landmark[axial_box]] = True
+    angle = np.arctan2(np.bincount(landmark, weights=np.sin(factor * world[:, 6]), minlength=n_landmarks),
+                       np.bincount(landmark, weights=np.cos(factor * world[:, 6]), minlength=n_landmarks))
+    yaw = np.where(axial, 0.5 * angle, angle)
+    diff = world[:, 6] - yaw[landmark]
+    dev = np.where(axial_box, wrap_axial(diff), wrap_angle(diff))
+    spread = np.bincount(landmark, weights=dev ** 2, minlength=n_landmarks) / count
     headed = np.zeros(n_landmarks, dtype=bool)
     headed[landmark[~np.isin(labels, cfg.yaw_free_labels)]] = True
     unstable = float(np.mean(spread[headed] > cfg.yaw_var_threshold)) if headed.any() else 0.0

@@ -7,7 +7,8 @@ Nodes are SE(2) poses ``(x, y, yaw)`` in one common frame: *agents* ``x_i`` and 
 ``k`` in ``i``'s own frame, with a ``3x3`` information matrix ``Omega_ik``:
 
     h(x_i, o_k) = x_i^-1 o_k = (R_i^T (t_k - t_i), yaw_k - yaw_i)
-    r_ik        = z_ik (-) h(x_i, o_k)          (plain difference, yaw wrapped to (-pi, pi])
+    r_ik        = z_ik (-) h(x_i, o_k)          (plain difference, yaw wrapped to (-pi, pi], or modulo
+                                                 pi to (-pi/2, pi/2] on ``axial_edges``)
     cost        = sum_ik rho(r_ik^T Omega_ik r_ik)
 
 (the paper's AG-PGO equation; ``rho`` is the robust kernel, the identity without one). Residuals
@@ -132,6 +133,9 @@ class PoseGraph:
     prior_agent: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (P,) agent of each prior
     prior_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (P, 3) prior means mu_p
     prior_information: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # (P, 3, 3) symmetric PSD
+    axial_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    """``(E,)`` bool, or empty for none: edges whose yaw residual is taken modulo pi (a box whose heading is
+    ambiguous by pi, e.g. a detector's flipped vehicle), wrapped to ``(-pi/2, pi/2]``."""
 
     def __post_init__(self) -> None:
         c = "PoseGraph"
@@ -139,6 +143,7 @@ class PoseGraph:
             "agent_poses": np.float64, "agent_fixed": bool, "landmark_poses": np.float64, "landmark_fixed": bool,
             "edge_agent": np.int64, "edge_landmark": np.int64, "measurements": np.float64, "information": np.float64,
             "prior_agent": np.int64, "prior_poses": np.float64, "prior_information": np.float64,
+            "axial_edges": bool,
         }
         for name in ("edge_agent", "edge_landmark", "prior_agent"):
             v = np.asarray(getattr(self, name))
@@ -147,10 +152,12 @@ class PoseGraph:
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=dtype))
         a, n_lm, e = len(self.agent_poses), len(self.landmark_poses), len(self.edge_agent)
         n_p = len(self.prior_agent)
+        if self.axial_edges.size == 0:
+            object.__setattr__(self, "axial_edges", np.zeros(e, dtype=bool))
         shapes = {
             "agent_poses": (a, 3), "agent_fixed": (a,), "landmark_poses": (n_lm, 3), "landmark_fixed": (n_lm,),
             "edge_agent": (e,), "edge_landmark": (e,), "measurements": (e, 3), "information": (e, 3, 3),
-            "prior_agent": (n_p,), "prior_poses": (n_p, 3), "prior_information": (n_p, 3, 3),
+            "prior_agent": (n_p,), "prior_poses": (n_p, 3), "prior_information": (n_p, 3, 3), "axial_edges": (e,),
         }
         for name, shape in shapes.items():
             v = getattr(self, name)
@@ -288,6 +295,11 @@ def solve_pose_graph(graph: PoseGraph, config: PoseGraphConfig | None = None) ->
 # ---------------------------------------------------------------------------------------------
 
 
+def wrap_axial(angle: np.ndarray) -> np.ndarray:
+    """``angle`` modulo pi, in ``(-pi/2, pi/2]``: the difference of two headings that are each ambiguous by pi."""
+    return 0.5 * wrap_angle(2.0 * np.asarray(angle, dtype=np.float64))
+
+
 def _or(value: np.ndarray | None, default: np.ndarray) -> np.ndarray:
     return default if value is None else np.asarray(value, dtype=np.float64)
 
@@ -300,7 +312,10 @@ def _linearise(graph: PoseGraph, agents: np.ndarray, landmarks: np.ndarray,
     dx, dy = ok[:, 0] - xi[:, 0], ok[:, 1] - xi[:, 1]
     hx, hy = c * dx + s * dy, -s * dx + c * dy
     z = graph.measurements
-    r = np.stack([z[:, 0] - hx, z[:, 1] - hy, wrap_angle(z[:, 2] - (ok[:, 2] - xi[:, 2]))], axis=1)
+    dyaw = z[:, 2] - (ok[:, 2] - xi[:, 2])
+    r = np.stack([z[:, 0] - hx, z[:, 1] - hy, wrap_angle(dyaw)], axis=1)
+    if graph.axial_edges.any():
+        r[graph.axial_edges, 2] = wrap_axial(dyaw[graph.axial_edges])
     e = len(r)
     ja = np.zeros((e, 3, 3))
     jl = np.zeros((e, 3, 3))
