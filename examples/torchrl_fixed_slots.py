@@ -5,7 +5,7 @@
 
 Groups come out as ``ego`` and ``slot`` (``slot_0 .. slot_{N-1}`` stacked); empty slots carry
 ``action_mask = [1, 0, 0]`` and TorchRL's masked action spec samples DROP for them.
-``numeric_infos`` and ``flat_ego_mask`` put infos and the ego's mask in the shapes TorchRL stacks.
+``numeric_infos`` puts the infos in the shapes TorchRL stacks (the ego's mask is a flat numpy vector already).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def main(argv: Sequence[str] | None = None) -> object:
     base = hydra_env.parallel_env("churn", pose_noise=0.2, seed=args.seed,
                                   dataset=DatasetConfig(seed=args.seed, num_sequences=1, num_frames=args.steps + 1,
                                                         domains=("d0", "d1", "d2")))
-    env = PettingZooWrapper(env=FixedSlots(base, args.slots, numeric_infos=True, flat_ego_mask=True),
+    env = PettingZooWrapper(env=FixedSlots(base, args.slots, numeric_infos=True),
                             seed=args.seed)
     rollout = env.rollout(args.steps)
     reward = rollout["next", "ego", "reward"].reshape(-1)

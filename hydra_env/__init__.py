@@ -7,7 +7,8 @@ The vocabulary a fusion policy needs is re-exported here (``from hydra_env impor
 ``EGO`` (the ego's agent id), ``Route`` and ``Alignment`` (the actions), ``CLASS_NAMES`` and
 ``ARCHITECTURES`` (label and ``architecture`` indices), ``pack_detections`` / ``unpack_detections``
 / ``unpack_boxes`` (the padded box arrays of observations) and ``public_infos`` (infos without the
-privileged truth).
+privileged truth). ``hydra_env.hydra_v0`` is the PettingZoo-style module (``env``, ``raw_env``,
+``parallel_env``); ``hydra_env.parallel_env`` is its short form.
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ if TYPE_CHECKING:
 
 __version__ = "0.1.0"
 
-__all__ = ["ARCHITECTURES", "CLASS_NAMES", "EGO", "Alignment", "Route", "pack_detections", "parallel_env",
-           "public_infos", "unpack_boxes", "unpack_detections"]
+__all__ = ["ARCHITECTURES", "CLASS_NAMES", "EGO", "Alignment", "Route", "hydra_v0", "pack_detections",
+           "parallel_env", "public_infos", "unpack_boxes", "unpack_detections"]
 
 CLASS_NAMES: tuple[str, ...] = ("vehicle", "pedestrian", "truck")
 """Detection classes in label order (V2X-Real super-classes)."""
@@ -42,8 +43,14 @@ _LAZY_EXPORTS: dict[str, str] = {
 which ``import hydra_env`` must not (the CLI's ``--help`` and the policy registry stay instant)."""
 
 
+_LAZY_MODULES: tuple[str, ...] = ("hydra_v0",)
+"""Submodules reachable as attributes (``hydra_env.hydra_v0``) without an explicit import."""
+
+
 def __getattr__(name: str) -> Any:
-    """A name of :data:`_LAZY_EXPORTS`, imported from its module on first access (PEP 562)."""
+    """A name of :data:`_LAZY_EXPORTS` or :data:`_LAZY_MODULES`, imported on first access (PEP 562)."""
+    if name in _LAZY_MODULES:
+        return importlib.import_module(f"{__name__}.{name}")
     module = _LAZY_EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -54,7 +61,7 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     """The module's names, the lazily imported ones included (for ``dir()`` and completion)."""
-    return sorted({*globals(), *_LAZY_EXPORTS})
+    return sorted({*globals(), *_LAZY_EXPORTS, *_LAZY_MODULES})
 
 
 def parallel_env(preset: str = "latent", pose_noise: float = 0.0, seed: int | None = None,

@@ -7,11 +7,41 @@ Each subcommand lives in a small ``_cmd_*`` function; heavy imports happen insid
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from hydra_env import __version__
 from hydra_env.runtime import tune_allocator
+
+_RST_ROLE = re.compile(r":[\w.:-]+:`(~?)([^`]*)`")
+_RST_QUOTE = re.compile(r"``([^`]*)``|`([^`]*)`")
+
+
+def strip_rst(text: str) -> str:
+    """``text`` with its RST markup (double-backtick literals, roles such as :class:, single backticks)
+    reduced to the plain words, since a terminal shows the markup raw."""
+    text = _RST_ROLE.sub(lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2), text)
+    return _RST_QUOTE.sub(lambda m: m.group(1) if m.group(1) is not None else m.group(2), text)
+
+
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Help that ends every option taking a value with ``(default: ...)``, unless its help already
+    says its default or it has none to show (None, an empty list, a plain on/off switch)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if not _shows_default(action) or "%(default)" in text or "(default" in text:
+            return text
+        return text + " (default: %(default)s)"
+
+
+def _shows_default(action: argparse.Action) -> bool:
+    """Whether ``action``'s default is worth printing: an option with a value (or a --x/--no-x switch) and a default."""
+    if not action.option_strings or action.default in (None, argparse.SUPPRESS) or action.default == []:
+        return False
+    return action.nargs != 0 or isinstance(action, argparse.BooleanOptionalAction)
 
 
 def _positive_int(text: str) -> int:
@@ -374,10 +404,10 @@ def _add_training_options(p: argparse.ArgumentParser, per_model_steps: bool = Fa
         p.add_argument("--steps", type=_positive_int, default=None,
                        help=f"optimizer steps of every model (default: each model's own, {d.steps} unless its spec says)")
     else:
-        p.add_argument("--steps", type=_positive_int, default=d.steps, help=f"optimizer steps (default {d.steps})")
-    p.add_argument("--batch-size", type=_positive_int, default=d.batch_size, help=f"batch size (default {d.batch_size})")
+        p.add_argument("--steps", type=_positive_int, default=d.steps, help="optimizer steps")
+    p.add_argument("--batch-size", type=_positive_int, default=d.batch_size, help="batch size")
     p.add_argument("--train-sequences", type=_positive_int, default=d.train_sequences,
-                   help=f"sequences of the training split (default {d.train_sequences})")
+                   help="sequences of the training split")
     p.add_argument("--out-dir", type=Path, default=Path(d.out_dir), help="folder for runs: checkpoints, log.jsonl")
     p.add_argument("--no-resume", action="store_true", help="start over even if the run has a checkpoint")
     p.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder to save into (default: the package's)")
@@ -389,21 +419,47 @@ def _add_collab_steps(p: argparse.ArgumentParser) -> None:
                                                       FUSION_STEPS, FUSION_WEIGHTING)
 
     p.add_argument("--collab-steps", type=_non_negative_int, default=COLLAB_STEPS,
-                   help=f"steps of the joint training of detector and fusion net; 0 keeps the zoo detector "
-                   f"(default {COLLAB_STEPS})")
+                   help="steps of the joint training of detector and fusion net; 0 keeps the zoo detector")
     p.add_argument("--fusion-steps", type=_non_negative_int, default=FUSION_STEPS,
-                   help=f"steps of the fusion net + fused head on cached maps of the frozen detector; 0 skips "
-                   f"(default {FUSION_STEPS})")
+                   help="steps of the fusion net + fused head on cached maps of the frozen detector; 0 skips")
     p.add_argument("--fusion-weighting", choices=("sigmoid", "logit", "max"), default=FUSION_WEIGHTING,
-                   help=f"how the pyramid fusion weighs agents per cell (default {FUSION_WEIGHTING})")
+                   help="how the pyramid fusion weighs agents per cell")
     p.add_argument("--fusion-residual", action=argparse.BooleanOptionalAction, default=FUSION_RESIDUAL,
                    help="collaborators add a correction to the ego's map, so the fused path alone is the ego's "
-                   f"map (default {FUSION_RESIDUAL}: HEAL's fusion, which replaces it)")
+                   f"map (default: {FUSION_RESIDUAL}, HEAL's fusion, which replaces it)")
     p.add_argument("--fusion-head-lr-scale", type=_non_negative_float, default=FUSION_HEAD_LR_SCALE,
-                   help="learning rate of the fused head relative to the fusion net's; 0 keeps the detector's head "
-                   f"(default {FUSION_HEAD_LR_SCALE:g})")
+                   help="learning rate of the fused head relative to the fusion net's; 0 keeps the detector's head")
     p.add_argument("--fusion-max-minutes", type=float, default=None,
-                   help="stop the fusion stage with a checkpoint after this many minutes (rerun to resume)")
+                   help="stop the fusion stage with a checkpoint after this many minutes, rerun to resume "
+                   "(default: no limit)")
+
+
+def _command(sub: argparse._SubParsersAction, name: str, **kwargs: str) -> argparse.ArgumentParser:
+    """Add subcommand ``name``, with the top parser's formatter (argparse does not pass it down)."""
+    return sub.add_parser(name, formatter_class=DefaultsHelpFormatter, **kwargs)
+
+
+def _experiment_default(field: str, limit: int | None = None) -> str:
+    """``(default: ...)`` for a bench flag left at None: each experiment's own value of ``field``,
+    experiments sharing a value grouped (the first ``limit`` groups only, when given)."""
+    from hydra_env.bench.experiments import EXPERIMENTS
+
+    groups: dict[str, list[str]] = {}
+    for name, exp in EXPERIMENTS.items():
+        groups.setdefault(_flag_text(getattr(exp, field), " " if field == "policies" else ","), []).append(name)
+    shown = list(groups.items())[:limit]
+    if len(groups) == 1:
+        return f"(default: the experiment's, {shown[0][0]} for all)"
+    more = "; ..." if len(shown) < len(groups) else ""
+    return ("(default: the experiment's: " + "; ".join(f"{v} for {', '.join(n)}" for v, n in shown) + more
+            + ")").replace("%", "%%")
+
+
+def _flag_text(value: object, sep: str) -> str:
+    """``value`` spelt as it is typed on the command line (tuples joined by ``sep``, floats short)."""
+    if isinstance(value, tuple):
+        return sep.join(_flag_text(v, sep) for v in value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -411,10 +467,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hydra-env",
         description="hydra-env: a PettingZoo benchmark for heterogeneous collaborative perception.",
+        epilog="Run 'hydra-env COMMAND --help' for a command's options.",
+        formatter_class=DefaultsHelpFormatter,
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}",
+                        help="print the package version and exit")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                help="the command to run, one of:")
 
-    make = sub.add_parser(
+    make = _command(sub, 
         "make-dataset",
         help="generate synthetic sequences and write them to disk",
         description="Generate synthetic sequences (roads, traffic, clutter, per-agent LiDAR) and write "
@@ -422,17 +483,17 @@ def build_parser() -> argparse.ArgumentParser:
         "beside --out and renamed into place; a concurrent writer of the same folder fails).",
     )
     make.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
-    make.add_argument("--sequences", type=_positive_int, default=4, help="number of sequences (default 4)")
-    make.add_argument("--frames", type=_positive_int, default=50, help="frames per sequence at 10 Hz (default 50)")
-    make.add_argument("--seed", type=_non_negative_int, default=0, help="dataset seed (default 0)")
+    make.add_argument("--sequences", type=_positive_int, default=4, help="number of sequences")
+    make.add_argument("--frames", type=_positive_int, default=50, help="frames per sequence at 10 Hz")
+    make.add_argument("--seed", type=_non_negative_int, default=0, help="dataset seed")
     make.add_argument("--domains", type=_domains, default=("d0",),
-                      help="comma-separated sensor domains to scan every agent in (default d0)")
+                      help="comma-separated sensor domains to scan every agent in (default: d0)")
     make.add_argument("--overwrite", action="store_true",
                       help="replace an existing dataset in --out whole (without it, a non-empty --out is refused)")
     make.add_argument("--quiet", action="store_true", help="no progress bar")
     make.set_defaults(func=_cmd_make_dataset)
 
-    show = sub.add_parser(
+    show = _command(sub, 
         "show-frame",
         help="render one frame's bird's-eye view to a PNG",
         description="Render one frame: roads, clutter, ground-truth boxes, every agent's point cloud and "
@@ -440,23 +501,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     show.add_argument("--data", type=Path, default=None, help="dataset folder written by make-dataset")
     show.add_argument("--seed", type=_non_negative_int, default=0, help="seed when generating (no --data)")
-    show.add_argument("--sequence", type=_non_negative_int, default=0, help="sequence index (default 0)")
-    show.add_argument("--frame", type=_non_negative_int, default=0, help="frame index (default 0)")
-    show.add_argument("--domain", default="d0", help="sensor domain of the point clouds (default d0)")
+    show.add_argument("--sequence", type=_non_negative_int, default=0, help="sequence index")
+    show.add_argument("--frame", type=_non_negative_int, default=0, help="frame index")
+    show.add_argument("--domain", default="d0", help="sensor domain of the point clouds")
     show.add_argument("--extent", type=float, default=60.0, help="half-width of the view around the ego, metres")
-    show.add_argument("--out", type=Path, default=Path("frame.png"), help="PNG path (default frame.png)")
+    show.add_argument("--out", type=Path, default=Path("frame.png"), help="PNG path")
     show.set_defaults(func=_cmd_show_frame)
 
-    train = sub.add_parser(
+    train = _command(sub, 
         "train",
         help="train one single-agent detector on the synthetic world",
         description="Train a detector (resumable; progress bar; log.jsonl with losses and validation AP on a "
         "held-out split). --save-to-zoo writes safetensors + JSON card into the model zoo.",
     )
-    train.add_argument("--arch", choices=("pointpillars", "second", "voxelnet"), default="pointpillars")
-    train.add_argument("--domain", type=lambda t: _domains(t)[0], default="d0", help="sensor domain (default d0)")
-    train.add_argument("--seed", type=_non_negative_int, default=0, help="training seed (default 0)")
-    train.add_argument("--name", default="", help="run / model name (default e.g. pp-d0-s0)")
+    train.add_argument("--arch", choices=("pointpillars", "second", "voxelnet"), default="pointpillars",
+                       help="detector architecture (--collaborative needs pointpillars)")
+    train.add_argument("--domain", type=lambda t: _domains(t)[0], default="d0", help="sensor domain")
+    train.add_argument("--seed", type=_non_negative_int, default=0, help="training seed")
+    train.add_argument("--name", default="",
+                       help="run / model name (default: <arch>-<domain>-s<seed>, e.g. pp-d0-s0)")
     train.add_argument("--save-to-zoo", action="store_true", help="save the trained model into the zoo")
     train.add_argument("--collaborative", action="store_true",
                        help="the ego's collaborative model of zoo model NAME: --collab-steps of joint fine-tuning "
@@ -466,64 +529,70 @@ def build_parser() -> argparse.ArgumentParser:
     _add_training_options(train)
     train.set_defaults(func=_cmd_train)
 
-    train_zoo = sub.add_parser(
+    train_zoo = _command(sub, 
         "train-zoo",
         help="train every model of the zoo from scratch and save it",
         description="Reproduce the shipped model zoo: trains each model of ZOO_SPECS and saves it to the zoo.",
     )
-    train_zoo.add_argument("--only", nargs="+", default=None, help="train only these zoo names")
+    train_zoo.add_argument("--only", nargs="+", default=None,
+                           help="train only these zoo names (default: every model of the zoo)")
     train_zoo.add_argument("--jobs", type=_positive_int, default=1,
-                           help="parallel training processes, the CPU threads split between them (default 1; "
-                                "2 reproduces the shipped zoo fastest on 2 cores)")
+                           help="parallel training processes, the CPU threads split between them (2 reproduces the "
+                                "shipped zoo fastest on 2 cores)")
     _add_training_options(train_zoo, per_model_steps=True)
     _add_collab_steps(train_zoo)
     train_zoo.set_defaults(func=_cmd_train_zoo, save_to_zoo=True)
 
     from hydra_env.bench.experiments import EXPERIMENTS
 
-    bench = sub.add_parser(
+    bench = _command(sub, 
         "bench", help="run fusion policies on the benchmark and write the paper's tables and plots",
         description="Policies x presets x pose noise x worlds x seeds on the embedded synthetic worlds; prints the "
                     "paper-format tables with 95% episode-bootstrap intervals and writes results.json, results.csv, "
                     "differences.csv, report.md and plots to --out. "
                     "Experiments: " + "; ".join(f"{k}: {e.description}" for k, e in EXPERIMENTS.items()))
-    bench.add_argument("--experiment", choices=sorted(EXPERIMENTS), default="main", help="experiment (default main)")
-    bench.add_argument("--preset", type=_csv(str), default=None, help="comma-separated presets (arch, latent, churn; heldout, scalability)")
+    bench.add_argument("--experiment", choices=sorted(EXPERIMENTS), default="main",
+                       help="experiment whose settings the other flags override")
+    bench.add_argument("--preset", type=_csv(str), default=None,
+                       help="comma-separated presets (arch, latent, churn; heldout, scalability) "
+                            + _experiment_default("presets"))
     bench.add_argument("--policies", nargs="+", default=None,
                        help="policy names (no_fusion late intermediate metadata coalign hydra ..., or a plugin's "
                             "entry point of group hydra_env.policies), NAME(k=v) or module:Class(k=v) of a module "
-                            "given with --allow-module")
+                            "given with --allow-module " + _experiment_default("policies", limit=1))
     bench.add_argument("--allow-module", action="append", default=[], metavar="MODULE",
                        help="allow --policies module:Class(...) from MODULE (exact dotted name; repeatable); no "
                             "other module is imported, and Class must implement FusionPolicy")
-    bench.add_argument("--noise", type=_csv(float), default=None, help="comma-separated pose noise sigmas (0,0.4)")
+    bench.add_argument("--noise", type=_csv(float), default=None,
+                       help="comma-separated pose noise sigmas, e.g. 0,0.4 " + _experiment_default("noises"))
     bench.add_argument("--first-world", type=_non_negative_int, default=4242,
-                       help="dataset seed of the first world (default 4242, the bench's; 7001 plays the held-out "
+                       help="dataset seed of the first world (default: 4242, the bench's; 7001 plays the held-out "
                        "worlds 7001, 7002, ... on which docs/results.md checks the acceptance figures)")
     bench.add_argument("--worlds", type=_worlds, default=None,
-                       help="world seeds per setting: dataset seeds 4242, 4243, ... (default: the experiment's, "
-                            "5 for main); must not reach a training or tuning seed")
+                       help="world seeds per setting: dataset seeds 4242, 4243, ..., which must not reach a "
+                            "training or tuning seed " + _experiment_default("worlds"))
     bench.add_argument("--seeds", type=_positive_int, default=None,
-                       help="episodes (sequences) per world (default: the experiment's, 1 for main)")
+                       help="episodes (sequences) per world " + _experiment_default("seeds"))
     bench.add_argument("--bootstrap", type=_positive_int, default=1000,
-                       help="bootstrap resamples of the episodes for every AP's 95%% interval (default 1000)")
-    bench.add_argument("--frames", type=_positive_int, default=None, help="frames per episode")
-    bench.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
-    bench.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder (default out/bench)")
+                       help="bootstrap resamples of the episodes for every AP's 95%% interval")
+    bench.add_argument("--frames", type=_positive_int, default=None,
+                       help="frames per episode " + _experiment_default("frames"))
+    bench.add_argument("--workers", type=_positive_int, default=2, help="worker processes")
+    bench.add_argument("--out", type=Path, default=Path("out/bench"), help="output folder")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.set_defaults(func=_cmd_bench, command_line=None)
 
-    ev = sub.add_parser("eval-zoo", help="measure local decoding and fusion gain of the zoo (held-out split)",
+    ev = _command(sub, "eval-zoo", help="measure local decoding and fusion gain of the zoo (held-out split)",
                         description="The perception acceptance figures: local decoding AP per sender, fusion gain.")
-    ev.add_argument("--ego", default="pp-d0-s0", help="the ego's collaborative model (default pp-d0-s0)")
+    ev.add_argument("--ego", default="pp-d0-s0", help="the ego's collaborative model")
     ev.add_argument("--senders", nargs="+", default=None, help="sender models (default: the whole zoo)")
-    ev.add_argument("--views", type=_positive_int, default=40, help="held-out views per sender (default 40)")
-    ev.add_argument("--collaborators", type=_positive_int, default=2, help="H_P collaborators fused (default 2)")
+    ev.add_argument("--views", type=_positive_int, default=40, help="held-out views per sender")
+    ev.add_argument("--collaborators", type=_positive_int, default=2, help="H_P collaborators fused")
     ev.add_argument("--no-fusion", action="store_true", help="local decoding only (skip the fusion-gain groups)")
     ev.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder (default: the package's)")
     ev.set_defaults(func=_cmd_eval_zoo)
 
-    zoo_cmd = sub.add_parser("zoo", help="list the model zoo with each model's validation AP",
+    zoo_cmd = _command(sub, "zoo", help="list the model zoo with each model's validation AP",
                              description="List the shipped detectors (and the ones not trained yet) with their cards.")
     zoo_cmd.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder (default: the package's)")
     zoo_cmd.set_defaults(func=_cmd_zoo)

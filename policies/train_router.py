@@ -16,10 +16,15 @@ Logs are CSV (SB3's logger, no tensorboard) plus a tqdm bar; the run stops at ``
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
+import inspect
+import io
 import shlex
 import sys
+import textwrap
 import time
+import tokenize
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +34,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
+from hydra_env.cli import DefaultsHelpFormatter, strip_rst
 from policies.learned_router import DEFAULT_CHECKPOINT, RouterCard, save_checkpoint
 
 __all__ = ["TrainRouterArgs", "evaluate_router", "main", "make_router_env", "train_router"]
@@ -40,30 +46,30 @@ class TrainRouterArgs:
 
     preset: str = "churn"  # env preset trained on
     slots: int = 4  # collaborator slots the router controls
-    held_out: tuple[str, ...] = ("pp-d2-s2",)  # zoo models removed from the churn mix (never seen)
+    held_out: tuple[str, ...] = ("pp-d2-s2",)  # zoo models left out of the churn mix, never trained on (bare flag: none)
     pose_noises: tuple[float, ...] = (0.0, 0.4)  # sigma of each parallel env (cycled over n_envs)
     n_envs: int = 2  # parallel envs (one process each when subproc)
     subproc: bool = True  # SubprocVecEnv (uses the cores) instead of DummyVecEnv
     data_seed: int = 0  # world of the training frames (the benchmark plays seed 4242)
-    num_sequences: int = 4
-    num_frames: int = 50
+    num_sequences: int = 4  # sequences of the training world
+    num_frames: int = 50  # frames per sequence (10 Hz)
     smoothing: bool = False  # the ego's smoothing flag (fixed, not learned)
     total_steps: int = 20_480  # env steps over all envs
     max_minutes: float = 28.0  # wall-clock cap of the learning loop
     n_steps: int = 256  # rollout length per env between updates
-    batch_size: int = 128
-    n_epochs: int = 8
-    learning_rate: float = 1e-3
-    gamma: float = 0.0  # contextual bandit: see the module docstring
-    gae_lambda: float = 0.95
-    ent_coef: float = 0.01
-    net_arch: tuple[int, ...] = (64, 64)
-    seed: int = 0
+    batch_size: int = 128  # PPO minibatch size
+    n_epochs: int = 8  # PPO epochs over each rollout
+    learning_rate: float = 1e-3  # Adam learning rate
+    gamma: float = 0.0  # discount factor; 0 as routing is a contextual bandit (why: the module docstring)
+    gae_lambda: float = 0.95  # GAE's lambda (bias-variance trade-off of the advantages)
+    ent_coef: float = 0.01  # entropy bonus of the PPO loss
+    net_arch: tuple[int, ...] = (64, 64)  # hidden layer widths of the policy and value MLPs
+    seed: int = 0  # seed of PPO and of the envs
     threads: int = 1  # torch threads per env process
     cache_mb: float = 3000.0  # message cache per env (frames repeat across episodes)
     out: str = str(DEFAULT_CHECKPOINT)  # checkpoint path stem (.safetensors + .json)
     log: str | None = None  # CSV folder of SB3's logger (default: <out>-logs)
-    progress: bool = True
+    progress: bool = True  # tqdm progress bar
 
 
 def _env_config(args: TrainRouterArgs, noise: float) -> Any:
@@ -180,27 +186,78 @@ def evaluate_router(choose: Callable[[dict[str, np.ndarray]], np.ndarray], env: 
     return float(np.mean(rewards))
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, DefaultsHelpFormatter):
+    """Defaults shown after every flag; the description (the module docstring) keeps its lines."""
+
+
+def _field_docs(cls: type) -> dict[str, str]:
+    """Each dataclass field's documentation, read from ``cls``'s source: the string literal after the
+    field (an attribute docstring) or else its trailing comment; {} when the source is unavailable."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    comments = {t.start[0]: t.string.lstrip("#").strip()
+                for t in tokenize.generate_tokens(io.StringIO(source).readline) if t.type == tokenize.COMMENT}
+    body = ast.parse(source).body[0].body
+    docs = {}
+    for node, after in zip(body, [*body[1:], None]):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            text = _docstring(after) or next(
+                (comments[n] for n in range(node.lineno, node.end_lineno + 1) if n in comments), "")
+            if text:
+                docs[node.target.id] = text
+    return docs
+
+
+def _docstring(node: ast.stmt | None) -> str:
+    """The text of ``node`` if it is a bare string literal (an attribute docstring), else ''."""
+    if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
+        return " ".join(inspect.cleandoc(node.value.value).split())
+    return ""
+
+
+def _field_help(name: str, default: Any, docs: dict[str, str]) -> str:
+    """A flag's help: its field's documentation without RST markup, plus tuple defaults spelt as typed
+    (argparse would print the tuple's repr); other defaults are added by the formatter."""
+    text = strip_rst(docs.get(name, f"TrainRouterArgs.{name}")).replace("%", "%%")
+    if isinstance(default, tuple):
+        text += f" (default: {' '.join(map(str, default)) if default else 'none'})"
+    return text
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    """The flags of ``python -m policies.train_router``: one per TrainRouterArgs field, with its
+    default and, as help, the field's documentation."""
+    p = argparse.ArgumentParser(prog="python -m policies.train_router", description=strip_rst(__doc__),
+                                formatter_class=_HelpFormatter)
+    docs = _field_docs(TrainRouterArgs)
     for f in dataclasses.fields(TrainRouterArgs):
         flag = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        help_ = _field_help(f.name, default, docs)
         if isinstance(default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_)
         elif isinstance(default, tuple):
             kind = type(default[0]) if default else str
-            p.add_argument(flag, type=kind, nargs="*", default=default)
+            p.add_argument(flag, type=kind, nargs="*", default=default, help=help_)
         elif f.name == "log":
-            p.add_argument(flag, default=default)
+            p.add_argument(flag, default=default, help=help_)
         else:
-            p.add_argument(flag, type=type(default), default=default)
+            p.add_argument(flag, type=type(default), default=default, help=help_)
     return p
 
 
+def parse_args(argv: Sequence[str]) -> TrainRouterArgs:
+    """``argv`` parsed into :class:`TrainRouterArgs` (lists back to the dataclass's tuples)."""
+    ns = _parser().parse_args(list(argv))
+    return TrainRouterArgs(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(ns).items()})
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Parse the flags, train, save the checkpoint and its card; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    ns = _parser().parse_args(argv)
-    args = TrainRouterArgs(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(ns).items()})
+    args = parse_args(argv)
     model, summary = train_router(args)
     command = "python -m policies.train_router" + ("" if not argv else " " + shlex.join(argv))
     fields = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(args).items()}

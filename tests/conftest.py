@@ -23,16 +23,15 @@ def run_in_fresh_process(code: str, hash_seed: str) -> str:
 
 
 def digest(*items: Any) -> str:
-    """sha256 of nested mappings / lists / arrays / scalars (keys sorted; ``timings_ms`` left out,
-    it is wall-clock): equal digests mean equal env outputs, byte for byte."""
+    """sha256 of nested mappings / lists / arrays / scalars (keys sorted): equal digests mean equal
+    env outputs, byte for byte (every key counts: the env's infos hold no wall-clock timings)."""
     h = hashlib.sha256()
 
     def feed(x: Any) -> None:
         if isinstance(x, Mapping):
             for k in sorted(x, key=str):
-                if k != "timings_ms":
-                    h.update(str(k).encode())
-                    feed(x[k])
+                h.update(str(k).encode())
+                feed(x[k])
         elif isinstance(x, (tuple, list)):
             for v in x:
                 feed(v)

@@ -87,7 +87,10 @@ def test_reward_and_infos_carry_the_step_ap_table() -> None:
     assert set(info["ap"]["0.5"]) == {"vehicle", "pedestrian", "truck", "total"}
     assert rew["ego"] == pytest.approx(info["ap"]["0.5"]["total"]) and len(set(rew.values())) == 1
     assert info["routes"] == {"cav_000": "LATE", "cav_001": "LATE", "cav_002": "LATE"}
-    assert {"stage1", "stage2", "score", "step_total"} <= set(info["timings_ms"])
+    assert "timings_ms" not in info  # wall-clock: on env.last_timings, so seeded infos are identical
+    assert {"stage1", "stage2", "score", "step_total"} <= set(env.last_timings)
+    env.last_timings.clear()  # a fresh dict each call
+    assert env.last_timings and env.last_timings == dict(env.last.timings_ms)
     assert env.accumulator.num_frames == 1
     assert env.accumulator.ap(0.5) == pytest.approx(rew["ego"])
 
@@ -114,8 +117,6 @@ def rollout(seed: int, preset: str = "churn", steps: int = 20) -> list[str]:
             trace.append(digest("reset", env.agents, obs, infos))
         out = env.step(random_actions(env, obs, rng))
         obs, infos = out[0], out[4]
-        for i in out[4].values():
-            i.pop("timings_ms", None)
         trace.append(digest(env.agents, *out))
     return trace
 
@@ -151,8 +152,6 @@ def test_a_rejected_step_leaves_the_env_exactly_as_it_was() -> None:
     assert env.accumulator.num_frames == 0 and env.frame_index == ref.frame_index
     assert env._rng.bit_generator.state == ref._rng.bit_generator.state  # no draw was made
     out, out_ref = env.step(good), ref.step(good)
-    for i in (*out[4].values(), *out_ref[4].values()):
-        i.pop("timings_ms", None)
     assert digest(*out) == digest(*out_ref)
 
 

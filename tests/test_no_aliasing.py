@@ -180,7 +180,7 @@ print(digest(*outputs))
 
 def test_rewards_and_observations_are_identical_across_processes() -> None:
     """Two fresh interpreters (other hash salts), one thread each: the same episode, byte for byte
-    (rewards, observations with feature maps, infos without wall-clock timings)."""
+    (rewards, observations with feature maps, infos)."""
     first = run_in_fresh_process(EPISODE_DIGEST, "0")
     assert len(first) == 64
     assert run_in_fresh_process(EPISODE_DIGEST, "4242") == first

@@ -96,7 +96,9 @@ def _fixed(slots: int = 2, preset: str = "churn", **kw) -> FixedSlots:
 
 
 def test_fixed_slots_passes_the_parallel_api_test() -> None:
-    parallel_api_test(_fixed(2), num_cycles=12)
+    env = _fixed(2)
+    parallel_api_test(env, num_cycles=12)
+    assert env.metadata["name"] == "hydra_fixed2_v0"  # the version suffix stays last, as PettingZoo names go
 
 
 def test_fixed_slots_constant_agents_and_inactive_slots_drop() -> None:
@@ -155,11 +157,13 @@ def test_fixed_slots_rejected_step_changes_nothing() -> None:
 
 
 def test_fixed_slots_numeric_infos_and_flat_mask_keep_fixed_shapes() -> None:
-    env = _fixed(2, numeric_infos=True, flat_ego_mask=True)
+    env = _fixed(2, numeric_infos=True)
     obs, infos = env.reset(seed=2)
     keys = {a: set(i) for a, i in infos.items()}
     assert keys == {"ego": {"ap", "reward_defined", "unslotted"}, "slot_0": {"active"}, "slot_1": {"active"}}
     assert obs["ego"]["action_mask"].shape == (5,) and env.observation_space("ego").contains(obs["ego"])
+    plain, _ = _fixed(2, numeric_infos=True).reset(seed=2)
+    np.testing.assert_array_equal(plain["ego"]["action_mask"], obs["ego"]["action_mask"])
     late = {f"slot_{i}": int(o is not None) for i, o in enumerate(env.state_slots.occupants)}  # empty slots DROP
     obs, rewards, _, _, infos = env.step({"ego": np.array([2, 0]), **late})
     assert {a: set(i) for a, i in infos.items()} == keys
@@ -169,7 +173,7 @@ def test_fixed_slots_numeric_infos_and_flat_mask_keep_fixed_shapes() -> None:
 @pytest.mark.filterwarnings("ignore:PettingZoo in TorchRL is tested")
 def test_fixed_slots_with_torchrl_pettingzoo_wrapper() -> None:
     torchrl = pytest.importorskip("torchrl.envs.libs.pettingzoo")
-    env = torchrl.PettingZooWrapper(env=_fixed(3, numeric_infos=True, flat_ego_mask=True), seed=0)
+    env = torchrl.PettingZooWrapper(env=_fixed(3, numeric_infos=True), seed=0)
     assert env.group_map == {"ego": ["ego"], "slot": ["slot_0", "slot_1", "slot_2"]}
     td = env.rollout(4)
     assert td["slot", "action"].shape == (4, 3)

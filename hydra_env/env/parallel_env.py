@@ -1,7 +1,9 @@
 """``HydraParallelEnv``: heterogeneous collaborative perception as a PettingZoo ``ParallelEnv``.
 
-| Creation           | `hydra_env.parallel_env("latent")` (presets `latent`, `arch`, `churn`)        |
+| Import             | `from hydra_env import hydra_v0`                                              |
 |--------------------|-------------------------------------------------------------------------------|
+| Creation           | `hydra_v0.parallel_env(preset="latent")` = `hydra_env.parallel_env("latent")` |
+| AEC                | `hydra_v0.env(...)` (`parallel_to_aec` + `OrderEnforcingWrapper`)             |
 | Actions            | Discrete (collaborators), MultiDiscrete (ego)                                 |
 | Parallel API       | Yes                                                                           |
 | Manual Control     | No                                                                            |
@@ -11,7 +13,9 @@
 | Action Values      | ego `[alignment 0..2, smoothing 0..1]`; collaborator route `0..2`             |
 | Observation Shape  | `Dict` per agent: `(max_boxes, 8)` boxes + labels + mask, pose, ... (below)   |
 | Observation Values | boxes, poses, features: reals; labels `0..2`; masks `{0, 1}`                  |
+| Action Mask        | numpy int8: ego `(5,)` (3 alignment + 2 smoothing bits), collaborator `(3,)`  |
 | Rewards            | the frame's AP at `reward_iou` (default 0.5), the same for every live agent   |
+| State Shape        | `(3 + 15 * max_agents,)` float32 in [0, 1] (243 for 16 agents; below)         |
 
 Each episode plays frames of one dataset sequence from the ego vehicle's point of view. Agents
 join (bound to a CAV or RSU in communication range, with a kind drawn from the config: backbone,
@@ -24,8 +28,11 @@ its noisy pose.
 2 truck``) and ``_mask`` ``(max_boxes,)`` (1 for a real box):
 
 - ego: ``detections`` (its own detector's boxes), ``num_collaborators`` (``Discrete(max_agents +
-  1)``), ``action_mask`` (a tuple of ``MultiBinary(3)`` alignments and ``MultiBinary(2)``
-  smoothing, as Gymnasium's ``sample(mask=...)`` takes).
+  1)``), ``action_mask`` (``MultiBinary(5)``, a numpy vector: 3 alignment bits, then 2 smoothing
+  bits; Gymnasium's ``MultiDiscrete.sample(mask=...)`` wants a tuple of per-component masks, so the
+  ego's action space, :class:`~hydra_env.env.spaces.EgoActionSpace`, splits the vector itself:
+  ``env.action_space("ego").sample(mask=obs["ego"]["action_mask"])`` works;
+  :func:`~hydra_env.env.spaces.split_ego_mask` gives the tuple for other code).
 - collaborator: ``detections`` (the boxes it sends, its own frame), ``local_detections`` (B_pred:
   the ego's local decoding of its map), ``pose`` (its reported pose relative to the ego, ``x m, y m,
   yaw rad`` float32), ``architecture`` (the one it claims: index into ``ARCHITECTURES``),
@@ -43,8 +50,24 @@ every live agent (0.0 for agents that joined this step, and for a frame without 
 ``infos["ego"]["reward_defined"]`` is False then). Nobody terminates except by leaving; every
 agent is truncated when the episode's last frame has been acted on.
 
+**State.** ``state()`` (``state_space``: a ``Box`` in [0, 1]) is one fixed-shape ``float32`` vector
+of the frame last observed, for centralised critics: the ego block (its box count / ``max_boxes``,
+live collaborators / ``max_agents``, step / last step), then 15 features per collaborator id of
+``possible_agents`` (row ``i`` is ``cav_{i:03d}``; zeros while that id is not live): the summary
+of its observation that learned routers read (``router_features.SLOT_FEATURES``: box counts and
+mean scores, agreement of its boxes with the ego's local decoding of its map, distance, claimed
+architecture, joined this step, steps since it joined). Nothing privileged; a fresh array each
+call. Names of every entry: ``env.global_state.columns`` (layout: :mod:`hydra_env.env.state`).
+
+**Seeding.** ``reset(seed=s)`` reseeds the env's generator and every possible agent's action and
+observation space (from a stream apart, so the env's draws do not depend on it): two runs reset with
+the same seed give identical observations, rewards, infos and ``space.sample()`` actions, agents
+that arrive later included.
+
 **Infos.** ``infos["ego"]`` has the frame, the step and, after a step, the per-class AP table of
-the step at 0.3/0.5/0.7, the routes, the alignment, the pose-graph iterations and the timings;
+the step at 0.3/0.5/0.7, the routes, the alignment and the pose-graph iterations (the step's
+wall-clock timings are kept out of the infos, so that seeded runs are identical: they are on
+``env.unwrapped.last_timings``, ms per phase);
 ``infos[a]["truth"]`` the privileged kind of each collaborator (``kind``, ``model``, ``domain``,
 ``entity``: the world id it is bound to, ``entity_type``, its true pose); ``env.accumulator`` the
 episode's AP; ``env.last`` the last step's boxes and poses.
@@ -105,8 +128,9 @@ from hydra_env.data.synthetic import SyntheticDataset
 from hydra_env.env.churn import Churn
 from hydra_env.env.messages import Member, MessageCache
 from hydra_env.env.reward import GroundTruth, StepScore, ground_truth, in_range, score_step
-from hydra_env.env.spaces import (action_space_collaborator, action_space_ego, architecture_index, copy_tree,
-                                  observation_space_collaborator, observation_space_ego, pack_detections)
+from hydra_env.env.spaces import (EGO_MASK_SIZE, action_space_collaborator, action_space_ego, architecture_index,
+                                  copy_tree, observation_space_collaborator, observation_space_ego, pack_detections)
+from hydra_env.env.state import GlobalState
 from hydra_env.env.types import EGO, EGO_INDEX, Alignment, Collaborator, Message, Route
 from hydra_env.geometry.transforms import se2_compose, se2_relative, wrap_angle
 from hydra_env.metrics import DetectionAccumulator
@@ -182,6 +206,9 @@ class HydraParallelEnv(ParallelEnv):
         for a in pool:
             self._obs_spaces[a] = observation_space_collaborator(k, feature_shape)
             self._act_spaces[a] = action_space_collaborator()
+        self.global_state = GlobalState(self.possible_agents, k, self.config.max_agents,
+                                         float(self.config.comm_range), self.config.frames_per_episode)
+        self._state_cache: np.ndarray | None = None  # state() of the frame last observed, built on demand
         self._rng = np.random.default_rng(seed)  # reset(seed=...) reseeds
         self._sequence = 0
         self._start = 0
@@ -248,6 +275,27 @@ class HydraParallelEnv(ParallelEnv):
         """The live collaborators (privileged: their true kinds), as a read-only mapping."""
         return MappingProxyType(self.churn.live)
 
+    @property
+    def last_timings(self) -> dict[str, float]:
+        """Wall time (ms) per phase of the last ``step`` (``stage1``, ``stage2``, ``score``,
+        ``step_total``, and the aligners that ran): a fresh dict, empty before the first step.
+        Kept out of the infos so that seeded runs give identical infos."""
+        return {} if self.last is None else dict(self.last.timings_ms)
+
+    @property
+    def state_space(self) -> spaces.Box:
+        """The ``Box`` of :meth:`state` (layout: :class:`hydra_env.env.state.GlobalState`)."""
+        return self.global_state.space
+
+    def state(self) -> np.ndarray:
+        """The global state of the frame last observed (module docstring), for centralised critics:
+        a fresh ``float32`` vector of fixed shape ``state_space.shape``, nothing privileged."""
+        if not self._was_reset:
+            raise RuntimeError("state() called before the first reset(); call reset() first")
+        if self._state_cache is None:
+            self._state_cache = self.global_state.build(self._last_obs, self.churn.live, self._step)
+        return self._state_cache.copy()
+
     def collaborator_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Each live collaborator's ``(true, reported)`` pose ``(x, y, yaw)`` in the ego frame at the
         frame last observed (privileged: the true pose). ``render`` draws them before the first step."""
@@ -280,6 +328,7 @@ class HydraParallelEnv(ParallelEnv):
         sequence = self.check_reset(seed, options)  # raises before any change
         if seed is not None:
             self._rng = np.random.default_rng(seed)
+            self._seed_spaces(seed)
         self._sequence = sequence if sequence is not None else self._draw_sequence()
         self._start = int(self._rng.integers(0, self.source.num_frames - self.config.frames_per_episode + 1))
         self._step = 0
@@ -289,6 +338,16 @@ class HydraParallelEnv(ParallelEnv):
         obs, infos = self._enter_frame(truth)
         self._was_reset = True
         return copy_tree(obs), copy_tree(infos)
+
+    def _seed_spaces(self, seed: int) -> None:
+        """Seed every possible agent's observation and action space from ``seed`` (a stream apart
+        from the env's generator, which stays untouched): ``space.sample()`` is then the same in two
+        runs reset with the same seed, for agents that arrive later too (PettingZoo's seed test)."""
+        agents = self.possible_agents
+        seeds = np.random.SeedSequence(seed).generate_state(2 * len(agents), dtype=np.uint32)
+        for i, a in enumerate(agents):
+            self._act_spaces[a].seed(int(seeds[2 * i]))
+            self._obs_spaces[a].seed(int(seeds[2 * i + 1]))
 
     def _draw_sequence(self) -> int:
         """A sequence drawn uniformly from ``config.sequences`` (default: all of the source's)."""
@@ -363,6 +422,7 @@ class HydraParallelEnv(ParallelEnv):
         self.agents = [EGO, *self.churn.live]
         self._draw_reported_poses(truth)
         self._last_obs = self._observe(truth)
+        self._state_cache = None
         infos = {a: self._agent_info(a, truth) for a in self.agents}
         return self._last_obs, infos
 
@@ -557,7 +617,7 @@ class HydraParallelEnv(ParallelEnv):
         return {
             **pack_detections("detections", ego_msg.detections, self.config.max_boxes),
             "num_collaborators": len(self.churn.live),
-            "action_mask": (np.ones(len(Alignment), dtype=np.int8), np.ones(_SMOOTHING_CHOICES, dtype=np.int8)),
+            "action_mask": np.ones(EGO_MASK_SIZE, dtype=np.int8),  # flat: 3 alignment bits, 2 smoothing bits
         }
 
     def _collaborator_observation(self, agent: str, truth: Frame) -> dict[str, Any]:
@@ -591,11 +651,12 @@ class HydraParallelEnv(ParallelEnv):
         return {"truth": info}
 
     def _ego_step_info(self, r: StepResult) -> dict[str, Any]:
-        """What a step adds to ``infos["ego"]``: AP table, routes, alignment, iterations, timings."""
+        """What a step adds to ``infos["ego"]``: AP table, routes, alignment, iterations (no wall-clock
+        timings: seeded runs must give identical infos; they are on :attr:`last_timings`)."""
         return {"ap": r.score.ap, "reward_defined": r.score.defined, "num_gt": len(r.gt.boxes),
                 "routes": {a: route.name for a, route in r.routes.items()}, "alignment": r.alignment.name,
                 "smoothing": r.smoothing, "alignment_iterations": dict(r.iterations),
-                "timings_ms": dict(r.timings_ms), "num_final": len(r.final), "failed_joins": self.churn.failed_joins}
+                "num_final": len(r.final), "failed_joins": self.churn.failed_joins}
 
     # -- rendering --------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:

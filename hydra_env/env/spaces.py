@@ -5,8 +5,12 @@ decoding of its map, each ``(K, 8)`` = box (7) + score with labels ``(K,)`` and 
 (highest scores first, zero padded); its reported pose relative to the ego ``(x, y, yaw)``; the
 architecture it claims (index into ``ARCHITECTURES``); ``action_mask`` over its ``Discrete(3)``
 routes; optionally its feature map adapted to the ego's grid. Ego observation: its own boxes,
-labels and mask, the number of live collaborators and ``action_mask``, a tuple of masks over its
-``MultiDiscrete([3, 2])`` action (alignment, smoothing) as Gymnasium's ``sample(mask=...)`` takes.
+labels and mask, the number of live collaborators and ``action_mask``, one flat ``MultiBinary(5)``
+numpy vector over the concatenated choices of its ``MultiDiscrete([3, 2])`` action (3 alignment
+bits, then 2 smoothing bits; PettingZoo's and TorchRL's convention: every mask is a numpy array).
+Gymnasium's ``MultiDiscrete.sample(mask=...)`` takes a *tuple* of per-component masks instead; the
+ego's action space (:class:`EgoActionSpace`, a ``MultiDiscrete``) also takes the flat vector and
+splits it (:func:`split_ego_mask`) — the only place the tuple exists.
 
 :func:`copy_tree` is how the env and its wrappers hand observations and infos out: fresh,
 writeable copies that share no memory with anything the env keeps.
@@ -25,10 +29,15 @@ from hydra_env import CLASS_NAMES
 from hydra_env.env.types import Alignment, Route
 from hydra_env.perception.types import ARCHITECTURES, Detections, ModelInfo
 
-__all__ = ["action_space_collaborator", "action_space_ego", "copy_tree", "observation_space_collaborator",
-           "observation_space_ego", "pack_detections", "unpack_boxes", "unpack_detections"]
+__all__ = ["EGO_MASK_SIZE", "EgoActionSpace", "action_space_collaborator", "action_space_ego", "copy_tree",
+           "observation_space_collaborator", "observation_space_ego", "pack_detections", "split_ego_mask",
+           "unpack_boxes", "unpack_detections"]
 
 _BOX = np.float32
+_EGO_NVEC = (len(Alignment), 2)
+"""Choices of the ego's action components: alignment (0 NONE, 1 COALIGN, 2 AG_PGO), smoothing (0/1)."""
+EGO_MASK_SIZE = sum(_EGO_NVEC)
+"""Length of the ego's flat ``action_mask`` (3 alignment bits, then 2 smoothing bits)."""
 
 
 def copy_tree(value: Any) -> Any:
@@ -106,7 +115,7 @@ def observation_space_ego(k: int, max_agents: int) -> spaces.Dict:
     return spaces.Dict({
         **_det_spaces("detections", k),
         "num_collaborators": spaces.Discrete(max_agents + 1),
-        "action_mask": spaces.Tuple((spaces.MultiBinary(len(Alignment)), spaces.MultiBinary(2))),
+        "action_mask": spaces.MultiBinary(EGO_MASK_SIZE),
     })
 
 
@@ -115,9 +124,35 @@ def action_space_collaborator() -> spaces.Discrete:
     return spaces.Discrete(len(Route))
 
 
-def action_space_ego() -> spaces.MultiDiscrete:
+def split_ego_mask(mask: Any) -> tuple[np.ndarray, ...]:
+    """The ego's flat ``action_mask`` as the tuple of per-component masks (alignment ``(3,)``,
+    smoothing ``(2,)``) that Gymnasium's ``MultiDiscrete.sample(mask=...)`` takes; a tuple passes through."""
+    if isinstance(mask, tuple):
+        return mask
+    flat = np.asarray(mask)
+    if flat.shape != (EGO_MASK_SIZE,):
+        raise ValueError(f"the ego's action_mask must be a flat vector of {EGO_MASK_SIZE} (3 alignment bits, then "
+                         f"2 smoothing bits) or a tuple of per-component masks; got shape {flat.shape}")
+    return tuple(np.split(flat, np.cumsum(_EGO_NVEC)[:-1]))
+
+
+class EgoActionSpace(spaces.MultiDiscrete):
+    """The ego's ``MultiDiscrete([3, 2])`` whose ``sample`` also takes the flat ``action_mask`` (or a
+    flat probability vector) of the observation, so that ``space.sample(mask=obs["action_mask"])``
+    works as it does for the collaborators' ``Discrete`` (PettingZoo's tests sample that way)."""
+
+    def __init__(self) -> None:
+        super().__init__(np.array(_EGO_NVEC, dtype=np.int64))
+
+    def sample(self, mask: Any = None, probability: Any = None) -> np.ndarray:
+        """A random action; ``mask`` / ``probability``: flat ``(5,)`` vectors or Gymnasium's tuples."""
+        return super().sample(mask=None if mask is None else split_ego_mask(mask),
+                              probability=None if probability is None else split_ego_mask(probability))
+
+
+def action_space_ego() -> EgoActionSpace:
     """``[alignment (0 NONE, 1 COALIGN, 2 AG_PGO), smoothing (0 off, 1 on)]``."""
-    return spaces.MultiDiscrete(np.array([len(Alignment), 2], dtype=np.int64))
+    return EgoActionSpace()
 
 
 def architecture_index(info: ModelInfo) -> int:

@@ -12,10 +12,13 @@ team reward; nobody terminates: the episode ends with ``truncations`` True for a
 ``numeric_infos=True`` keeps only fixed-shape numbers in the infos, the same keys at reset and at
 every step (ego: ``ap`` = total AP at the reward IoU, ``reward_defined``, ``unslotted`` count;
 slots: ``active``), which is what TorchRL's ``PettingZooWrapper`` can stack into tensors.
-``flat_ego_mask=True`` gives the ego's ``action_mask`` as one ``MultiBinary(5)`` vector over the
-concatenated choices of its ``MultiDiscrete([3, 2])`` action (TorchRL's convention) instead of
-the tuple of per-component masks Gymnasium's ``sample(mask=...)`` takes (PettingZoo's api test).
-For TorchRL use both: ``FixedSlots(env, 4, numeric_infos=True, flat_ego_mask=True)``.
+The ego's ``action_mask`` is the env's: one flat ``MultiBinary(5)`` numpy vector over the
+concatenated choices of its ``MultiDiscrete([3, 2])`` action (TorchRL's and PettingZoo's
+convention; its action space's ``sample(mask=...)`` takes it). For TorchRL: ``FixedSlots(env, 4, numeric_infos=True)``.
+
+The name is the env's with the slot count before its version (``hydra_fixed4_v0``);
+``state()`` / ``state_space`` are the env's global state (its layout:
+:mod:`hydra_env.env.state`; rows by collaborator id, not by slot).
 
 Observations and infos are fresh copies (as the env's are): modifying them changes nothing.
 ``step`` before the first ``reset`` raises ``RuntimeError``; a rejected ``step`` changes nothing.
@@ -23,6 +26,7 @@ Observations and infos are fresh copies (as the env's are): modifying them chang
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -35,7 +39,7 @@ from hydra_env.env.slots import SlotAssigner, SlotState
 from hydra_env.env.spaces import copy_tree
 from hydra_env.env.types import EGO, Route
 
-__all__ = ["FixedSlots", "slot_name"]
+__all__ = ["FixedSlots", "fixed_slots_name", "slot_name"]
 
 _DROP_ONLY = np.eye(len(Route), dtype=np.int8)[Route.DROP]
 """The action mask of an empty slot: only DROP."""
@@ -58,6 +62,13 @@ def _route(name: str, value: Any) -> int:
     return int(v)
 
 
+def fixed_slots_name(name: str, slots: int) -> str:
+    """``name`` with ``_fixed{slots}`` before its ``_vN`` suffix (``hydra_v0`` -> ``hydra_fixed4_v0``),
+    so the wrapped env's name keeps PettingZoo's version suffix; appended when there is none."""
+    match = re.fullmatch(r"(.*)(_v\d+)", name)
+    return f"{match[1]}_fixed{slots}{match[2]}" if match else f"{name}_fixed{slots}"
+
+
 def _zeros(space: spaces.Space) -> Any:
     """An all-zeros sample of ``space`` (nested for Dict/Tuple)."""
     if isinstance(space, spaces.Dict):
@@ -72,16 +83,14 @@ def _zeros(space: spaces.Space) -> Any:
 class FixedSlots(ParallelEnv):
     """Wrap a :class:`~hydra_env.env.parallel_env.HydraParallelEnv` (see the module docstring)."""
 
-    def __init__(self, env: Any, slots: int = 4, numeric_infos: bool = False, flat_ego_mask: bool = False) -> None:
-        for name, flag in (("numeric_infos", numeric_infos), ("flat_ego_mask", flat_ego_mask)):
-            if not isinstance(flag, (bool, np.bool_)):
-                raise ValueError(f"FixedSlots: {name} must be a bool; got {flag!r}")
+    def __init__(self, env: Any, slots: int = 4, numeric_infos: bool = False) -> None:
+        if not isinstance(numeric_infos, (bool, np.bool_)):
+            raise ValueError(f"FixedSlots: numeric_infos must be a bool; got {numeric_infos!r}")
         self.env = env
         self.numeric_infos = bool(numeric_infos)
-        self.flat_ego_mask = bool(flat_ego_mask)
         self.assigner = SlotAssigner(slots)
         self.slots = slots
-        self.metadata = {**env.metadata, "name": f"{env.metadata.get('name', 'hydra')}_fixed{slots}"}
+        self.metadata = {**env.metadata, "name": fixed_slots_name(env.metadata.get("name", "hydra_v0"), slots)}
         self.render_mode = env.render_mode
         self.possible_agents = [EGO, *(slot_name(i) for i in range(slots))]
         self.agents: list[str] = []
@@ -91,11 +100,7 @@ class FixedSlots(ParallelEnv):
         self._slot_obs_space = spaces.Dict({**base.spaces, "active": spaces.MultiBinary(1),
                                             "fresh": spaces.MultiBinary(1)})
         self._slot_act_space = env.action_space(collab)
-        ego_space = env.observation_space(EGO)
-        if self.flat_ego_mask:
-            n = int(np.sum(env.action_space(EGO).nvec))
-            ego_space = spaces.Dict({**ego_space.spaces, "action_mask": spaces.MultiBinary(n)})
-        self._ego_obs_space = ego_space
+        self._ego_obs_space = env.observation_space(EGO)
         self._empty = {**_zeros(base), "action_mask": _DROP_ONLY.copy(),
                        "active": np.zeros(1, dtype=np.int8), "fresh": np.zeros(1, dtype=np.int8)}
 
@@ -115,6 +120,15 @@ class FixedSlots(ParallelEnv):
     def _check_agent(self, agent: str) -> None:
         if agent not in self.possible_agents:
             raise KeyError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+
+    @property
+    def state_space(self) -> spaces.Box:
+        """The wrapped env's global-state ``Box`` (:mod:`hydra_env.env.state`)."""
+        return self.env.state_space
+
+    def state(self) -> np.ndarray:
+        """The wrapped env's global state of the frame last observed (a fresh array)."""
+        return self.env.state()
 
     @property
     def state_slots(self) -> SlotState:
@@ -177,10 +191,7 @@ class FixedSlots(ParallelEnv):
 
     def _slot_obs(self, obs: Mapping[str, Any], state: SlotState) -> dict[str, Any]:
         """Per-slot observations built from the env's (fresh) ones; empty slots get copies of zeros."""
-        ego = obs[EGO]
-        if self.flat_ego_mask:
-            ego = {**ego, "action_mask": np.concatenate([np.asarray(m, dtype=np.int8) for m in ego["action_mask"]])}
-        out: dict[str, Any] = {EGO: ego}
+        out: dict[str, Any] = {EGO: obs[EGO]}
         for i, occupant in enumerate(state.occupants):
             if occupant is None:
                 out[slot_name(i)] = copy_tree(self._empty)
