@@ -446,7 +446,7 @@ def _experiment_default(field: str, limit: int | None = None) -> str:
 
     groups: dict[str, list[str]] = {}
     for name, exp in EXPERIMENTS.items():
-        groups.setdefault(_flag_text(getattr(exp, field), " " if field == "policies" else ","), []).append(name)
+        groups.setdefault(flag_text(getattr(exp, field), " " if field == "policies" else ","), []).append(name)
     shown = list(groups.items())[:limit]
     if len(groups) == 1:
         return f"(default: the experiment's, {shown[0][0]} for all)"
@@ -455,10 +455,10 @@ def _experiment_default(field: str, limit: int | None = None) -> str:
             + ")").replace("%", "%%")
 
 
-def _flag_text(value: object, sep: str) -> str:
+def flag_text(value: object, sep: str) -> str:
     """``value`` spelt as it is typed on the command line (tuples joined by ``sep``, floats short)."""
     if isinstance(value, tuple):
-        return sep.join(_flag_text(v, sep) for v in value)
+        return sep.join(flag_text(v, sep) for v in value)
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 

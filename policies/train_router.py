@@ -34,7 +34,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
-from hydra_env.cli import DefaultsHelpFormatter, strip_rst
+from hydra_env.cli import DefaultsHelpFormatter, flag_text, strip_rst
 from policies.learned_router import DEFAULT_CHECKPOINT, RouterCard, save_checkpoint
 
 __all__ = ["TrainRouterArgs", "evaluate_router", "main", "make_router_env", "train_router"]
@@ -222,7 +222,7 @@ def _field_help(name: str, default: Any, docs: dict[str, str]) -> str:
     (argparse would print the tuple's repr); other defaults are added by the formatter."""
     text = strip_rst(docs.get(name, f"TrainRouterArgs.{name}")).replace("%", "%%")
     if isinstance(default, tuple):
-        text += f" (default: {' '.join(map(str, default)) if default else 'none'})"
+        text += f" (default: {flag_text(default, ' ') if default else 'none'})"
     return text
 
 

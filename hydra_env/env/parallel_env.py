@@ -128,8 +128,9 @@ from hydra_env.data.synthetic import SyntheticDataset
 from hydra_env.env.churn import Churn
 from hydra_env.env.messages import Member, MessageCache
 from hydra_env.env.reward import GroundTruth, StepScore, ground_truth, in_range, score_step
-from hydra_env.env.spaces import (EGO_MASK_SIZE, action_space_collaborator, action_space_ego, architecture_index,
-                                  copy_tree, observation_space_collaborator, observation_space_ego, pack_detections)
+from hydra_env.env.spaces import (EGO_MASK_SIZE, SMOOTHING_CHOICES, action_space_collaborator, action_space_ego,
+                                  architecture_index, copy_tree, observation_space_collaborator, observation_space_ego,
+                                  pack_detections)
 from hydra_env.env.state import GlobalState
 from hydra_env.env.types import EGO, EGO_INDEX, Alignment, Collaborator, Message, Route
 from hydra_env.geometry.transforms import se2_compose, se2_relative, wrap_angle
@@ -146,8 +147,6 @@ _SIGNATURE_PROBE = {"options": 1}
 calls ``reset(seed=0, options={"options": 1})`` to check that ``reset`` takes options."""
 _CORRECTION_FLOOR = np.diag([1e-4, 1e-4, 1e-6])  # m^2, m^2, rad^2: a solved pose is never treated as exact
 _SMOOTHER_STD_FLOOR = np.array([0.05, 0.05, np.deg2rad(0.05)])  # m, m, rad: floor of a report's std in the filter
-_SMOOTHING_CHOICES = 2
-"""The ego's smoothing flag: 0 off, 1 on."""
 
 Correction = tuple[np.ndarray, np.ndarray]
 """An aligner's corrected pose (ego frame) of one agent and its ``(3, 3)`` covariance."""
@@ -796,7 +795,7 @@ def _ego_action(value: Any) -> tuple[Alignment, int]:
     a, sm = int(arr[0]), int(arr[1])
     if not 0 <= a < len(Alignment):
         raise ValueError(f"agent 'ego': alignment {a} out of range [0, {len(Alignment)}) (0 NONE, 1 COALIGN, 2 AG_PGO)")
-    if not 0 <= sm < _SMOOTHING_CHOICES:
+    if not 0 <= sm < SMOOTHING_CHOICES:
         raise ValueError(f"agent 'ego': smoothing {sm} must be 0 (off) or 1 (on)")
     return Alignment(a), sm
 

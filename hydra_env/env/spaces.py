@@ -29,12 +29,14 @@ from hydra_env import CLASS_NAMES
 from hydra_env.env.types import Alignment, Route
 from hydra_env.perception.types import ARCHITECTURES, Detections, ModelInfo
 
-__all__ = ["EGO_MASK_SIZE", "EgoActionSpace", "action_space_collaborator", "action_space_ego", "copy_tree",
-           "observation_space_collaborator", "observation_space_ego", "pack_detections", "split_ego_mask",
+__all__ = ["EGO_MASK_SIZE", "SMOOTHING_CHOICES", "EgoActionSpace", "action_space_collaborator", "action_space_ego",
+           "copy_tree", "observation_space_collaborator", "observation_space_ego", "pack_detections", "split_ego_mask",
            "unpack_boxes", "unpack_detections"]
 
 _BOX = np.float32
-_EGO_NVEC = (len(Alignment), 2)
+SMOOTHING_CHOICES = 2
+"""The ego's smoothing flag: 0 off, 1 on."""
+_EGO_NVEC = (len(Alignment), SMOOTHING_CHOICES)
 """Choices of the ego's action components: alignment (0 NONE, 1 COALIGN, 2 AG_PGO), smoothing (0/1)."""
 EGO_MASK_SIZE = sum(_EGO_NVEC)
 """Length of the ego's flat ``action_mask`` (3 alignment bits, then 2 smoothing bits)."""
