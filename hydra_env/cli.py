@@ -510,6 +510,17 @@ def _cmd_zoo(args: argparse.Namespace) -> int:
                  if ap.get(iou, {}).get(cls) is not None]
         fusion = "yes" if c.collaborative else "no"
         print(f"{name:<16}{c.info.arch:<14}{c.info.domain:<8}{c.num_parameters:>8}  {fusion:<7}{'  '.join(cells)}")
+    from hydra_env.perception.aligner_zoo import aligner_card, available_aligners
+
+    aligners = available_aligners(args.zoo_dir)
+    if aligners:
+        print(f"\n{'aligner':<22}{'method':<8}{'sender':<16}{'receiver':<14}{'steps':>6}{'minutes':>9}  "
+              "aligned / H_P local decoding AP@0.5")
+    for name in aligners:
+        a = aligner_card(name, args.zoo_dir)
+        ratio = a.validation.get("aligned_over_h_p", {}).get("0.5")
+        print(f"{name:<22}{a.method:<8}{a.sender:<16}{a.receiver:<14}{a.training.get('steps', '-'):>6}"
+              f"{a.training.get('train_minutes', '-'):>9}  {'-' if ratio is None else f'{ratio:.3f}'}")
     return 0
 
 
@@ -699,6 +710,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_training_options(train_zoo, per_model_steps=True)
     _add_collab_steps(train_zoo)
     train_zoo.set_defaults(func=_cmd_train_zoo, save_to_zoo=True)
+
+    from hydra_env import cli_baselines
+
+    cli_baselines.add_commands(sub, _command, _positive_int)
 
     from hydra_env.bench.experiments import EXPERIMENTS
 

@@ -191,7 +191,10 @@ class EnvConfig:
     agent sends them with its features) with the fused head's, by ``stage1_box_merge`` (default
     ``"wbf"``, one of the stage-2 operators): the fused head ranks one-cell objects badly where each
     agent's own head scores them well (``docs/benchmarks.md``); ``()`` is pure feature fusion, the
-    paper's stage 1.
+    paper's stage 1. ``feature_aligners`` names trained aligners of the zoo
+    (``<zoo>/aligners``, :mod:`hydra_env.perception.aligner_zoo`; e.g. HEAL's ``heal-second-d0-s3``):
+    a message from an aligner's sender model reaches stage 1 and the local decoding through it instead
+    of the naive ``adapt``; each must be trained for ``ego_model`` (checked when the env is built).
 
     Validation is strict: counts are ints and flags bools (``True`` is not ``1``), magnitudes real
     numbers (a string is refused, not parsed); ``max_agents`` is in [len(churn.initial),
@@ -223,6 +226,7 @@ class EnvConfig:
     agpgo_intermediate: bool = True
     stage1_box_classes: tuple[str, ...] = ("pedestrian",)
     stage1_box_merge: str = "wbf"
+    feature_aligners: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         self._check_parts()
@@ -250,6 +254,10 @@ class EnvConfig:
         ok = (isinstance(classes, tuple) and all(isinstance(n, str) and n in CLASS_NAMES for n in classes)
               and len(set(classes)) == len(classes))
         check_field(ok, c, "stage1_box_classes", classes, f"a tuple of distinct class names from {list(CLASS_NAMES)}")
+        aligners = self.feature_aligners
+        ok = (isinstance(aligners, tuple) and len(set(aligners)) == len(aligners)
+              and all(isinstance(n, str) and re.fullmatch(_ZOO_NAME, n) is not None for n in aligners))
+        check_field(ok, c, "feature_aligners", aligners, "a tuple of distinct aligner names of the zoo")
 
     def _check_episode(self) -> None:
         """Episode length and sequence choice against the dataset's sizes."""

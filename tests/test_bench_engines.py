@@ -16,8 +16,10 @@ from hydra_env.bench.engines import RAY_CONNECT_HINT, RAY_INSTALL_HINT, ProcessE
 from hydra_env.cli import main
 
 MAIN_TINY = ["bench", "--quiet", "--experiment", "main", "--frames", "2", "--worlds", "1", "--seeds", "1",
-             "--bootstrap", "50", "--workers", "2"]
-"""The ``main`` experiment (arch and latent, clean and 0.4, all seven policies) on one 2-frame episode each."""
+             "--bootstrap", "50", "--workers", "2", "--policies", "no_fusion", "late", "intermediate", "metadata",
+             "coalign", "hydra_coalign", "hydra"]
+"""The ``main`` experiment (arch and latent, clean and 0.4) with its seven training-free policies on one
+2-frame episode each (the trained baselines' envs would only add model loading)."""
 
 
 def _figures(out: Path) -> dict[str, object]:

@@ -191,14 +191,19 @@ def test_render_rgb_array() -> None:
         make("latent", render_mode="ascii")
 
 
-def test_churn_stress_every_id_once_per_episode() -> None:
+@pytest.mark.parametrize("steps", [pytest.param(250, id="250-steps"),
+                                   pytest.param(1000, id="1000-steps", marks=pytest.mark.slow)])
+def test_churn_stress_every_id_once_per_episode(steps: int) -> None:
+    """Random routes through many churn episodes: no id comes back within an episode, arrivals earn
+    nothing on their first step. The default run plays 250 steps (about 70 s on 2 cores, the single
+    slowest test before); ``-m slow`` the full 1000."""
     env = make("churn", pose_noise=0.2, cache_entries=20000, max_agents=64,
                dataset=DatasetConfig(seed=5, num_sequences=2, num_frames=20, domains=("d0", "d1", "d2")))
     obs, infos = env.reset(seed=11)
     rng = np.random.default_rng(11)
     joins = leaves = episodes = 0
     seen, finished = set(env.agents), set()
-    for _ in range(1000):
+    for _ in range(steps):
         if not env.agents:
             obs, infos = env.reset()
             episodes += 1
@@ -214,7 +219,7 @@ def test_churn_stress_every_id_once_per_episode() -> None:
         finished |= left
         joins += len(arrived)
         leaves += len(left)
-    assert episodes >= 40 and joins > 100 and leaves > 100
+    assert episodes >= steps // 25 and joins > steps // 10 and leaves > steps // 10
 
 
 def episode_ap(route_of_kind: dict[str, int], iou: float = 0.5, frames: int = 10, noise: float = 0.0,

@@ -91,7 +91,7 @@ def test_config_and_zoo_agree_on_names() -> None:
     assert config._ZOO_NAME == zoo.MODEL_NAME_PATTERN
     for good in ("pp-d0-s0", "second-d0-s3", "my_model.v2", "x" * 128):
         assert zoo.check_model_name(good) == good and AgentSpec(model=good).model == good
-    assert sorted(zoo.available(zoo.ZOO_DIR)) == sorted(zoo.ZOO_SPECS)
+    assert sorted(zoo.available(zoo.ZOO_DIR)) == sorted([*zoo.ZOO_SPECS, *zoo.BASELINE_MODELS])
 
 
 def test_the_sha_covers_the_card(root: Path) -> None:

@@ -139,17 +139,32 @@ def recorded_source(data: Sequence[str]) -> Any:
 
 def run_job(job: Job) -> list[EpisodeResult]:
     """Play ``job``'s episode once per policy (in this process): on the generated world of
-    ``job.world``, or on sequence ``job.seed`` of the recorded dataset ``job.data``."""
+    ``job.world``, or on sequence ``job.seed`` of the recorded dataset ``job.data``. Policies with
+    env settings of their own (``PolicySpec.env``, e.g. ``heal``) get an env of their own, built once
+    per distinct setting; results stay in the job's policy order."""
+    envs: dict[tuple[tuple[str, Any], ...], Any] = {}
+    out = []
+    for spec in job.policies:
+        if spec.env not in envs:
+            envs[spec.env] = _build_env(job, spec.env)
+        out.append(_play_episode(envs[spec.env], job, spec))
+    return out
+
+
+def _build_env(job: Job, policy_env: tuple[tuple[str, Any], ...]) -> Any:
+    """The env of ``job`` with ``policy_env``'s EnvConfig fields (which must not clash with the job's)."""
     import hydra_env
 
+    overrides = dict(job.overrides)
+    clash = sorted(set(overrides) & {k for k, _ in policy_env})
+    if clash:
+        raise ValueError(f"job overrides {clash} clash with a policy's own env settings {dict(policy_env)}")
+    overrides.update(policy_env)
     if job.data:
         source = recorded_source(job.data)
-        env = hydra_env.parallel_env(job.preset, pose_noise=job.noise, source=source, dataset=source.config,
-                                     episode_length=min(job.frames, source.sequence_length(job.seed)),
-                                     **dict(job.overrides))
-    else:
-        env = hydra_env.parallel_env(job.preset, pose_noise=job.noise, dataset=_dataset(job), **dict(job.overrides))
-    return [_play_episode(env, job, spec) for spec in job.policies]
+        return hydra_env.parallel_env(job.preset, pose_noise=job.noise, source=source, dataset=source.config,
+                                      episode_length=min(job.frames, source.sequence_length(job.seed)), **overrides)
+    return hydra_env.parallel_env(job.preset, pose_noise=job.noise, dataset=_dataset(job), **overrides)
 
 
 def _play_episode(env: Any, job: Job, spec: PolicySpec) -> EpisodeResult:

@@ -120,13 +120,15 @@ def _domain_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
         for s in r.steps:
             for a, v in s.domain_scores.items():
                 if a in s.kinds:
-                    scores[(s.kinds[a], r.job.noise)].append(v)
+                    scores[(s.kinds[a], r.job.noise, r.policy)].append(v)
     if not scores:
         return None
     fig, (ax,) = _figure(1, width=6)
     keys = sorted(scores)
+    several = len({p for _, _, p in keys}) > 1  # e.g. hydra and hydra_heal: label each box with its policy
     ax.boxplot([scores[k] for k in keys], showfliers=True)
-    ax.set_xticks(range(1, len(keys) + 1), [f"{k}\nsigma {n:g}" for k, n in keys])  # works on matplotlib 3.7+
+    ax.set_xticks(range(1, len(keys) + 1),  # works on matplotlib 3.7+
+                  [f"{k}\nsigma {n:g}" + (f"\n{p}" if several else "") for k, n, p in keys])
     ax.set_ylabel("S_domain (Soft-AP)")
     ax.set_title("domain scores per agent kind")
     ax.grid(alpha=0.3, axis="y")

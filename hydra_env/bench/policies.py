@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import Any
 
-__all__ = ["ENTRY_POINT_GROUP", "FUSION_POLICY_MEMBERS", "MAX_POLICY_LENGTH", "POLICIES", "PolicySpec",
-           "parse_policy", "plugin_policies"]
+__all__ = ["E2E_ALIGNERS", "E2E_MODEL", "ENTRY_POINT_GROUP", "FUSION_POLICY_MEMBERS", "HEAL_ALIGNERS",
+           "MAX_POLICY_LENGTH", "POLICIES", "POLICY_ENVS", "PolicySpec", "parse_policy", "plugin_policies"]
 
 POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
     "no_fusion": ("baselines.simple:NoFusion", {}),
@@ -54,10 +54,32 @@ POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
     "late_agpgo": ("baselines.simple:LateFusion", {"alignment": 2}),
     "intermediate_agpgo": ("baselines.simple:IntermediateFusion", {"alignment": 2}),
     "learned": ("policies.learned_router:LearnedRouter", {}),
+    "heal": ("baselines.simple:IntermediateFusion", {}),
+    "hydra_heal": ("policies.hydra:HyDRA", {}),
+    "e2e": ("baselines.simple:IntermediateFusion", {}),
 }
 """Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells, and
 ``intermediate`` / ``intermediate_agpgo`` its other reading of "no classifier" (everyone INTERMEDIATE);
-``learned`` is the shipped PPO router (``policies/weights/router-churn``)."""
+``learned`` is the shipped PPO router (``policies/weights/router-churn``). ``heal``, ``hydra_heal``
+and ``e2e`` play under the env settings of :data:`POLICY_ENVS` (the trained baselines' models)."""
+
+HEAL_ALIGNERS: tuple[str, ...] = ("heal-pp-d0-s7", "heal-pp-d1-s1", "heal-pp-d2-s2", "heal-second-d0-s3",
+                                  "heal-voxelnet-d0-s4")
+"""HEAL's backward-aligned kinds, one aligner each to the ego's frozen ``pp-d0-s0``
+(``hydra-env train-aligner``)."""
+E2E_MODEL = "e2e-pp-d0-s0"
+"""The E2E baseline's collaborative model (fusion net and head trained jointly with its aligners)."""
+E2E_ALIGNERS: tuple[str, ...] = tuple("e2e-" + a.removeprefix("heal-") for a in HEAL_ALIGNERS)
+"""The E2E baseline's per-kind aligners (``hydra-env train-e2e``), trained with :data:`E2E_MODEL`."""
+
+POLICY_ENVS: dict[str, dict[str, Any]] = {
+    "heal": {"feature_aligners": HEAL_ALIGNERS},
+    "hydra_heal": {"feature_aligners": HEAL_ALIGNERS},
+    "e2e": {"ego_model": E2E_MODEL, "feature_aligners": E2E_ALIGNERS},
+}
+"""EnvConfig fields a built-in policy is played under (the bench builds one env per distinct set):
+``heal`` is everyone INTERMEDIATE with HEAL's aligners, ``hydra_heal`` HyDRA's routing with them
+(the domain classifier then sees aligned kinds), ``e2e`` everyone INTERMEDIATE through the E2E model."""
 
 ENTRY_POINT_GROUP = "hydra_env.policies"
 """Entry-point group of plugin policies: ``name = "module:Class"`` (a built-in name wins over a plugin's)."""
@@ -140,6 +162,8 @@ class PolicySpec:
     target: str
     kwargs: dict[str, Any] = field(default_factory=dict)
     allow_modules: tuple[str, ...] = ()
+    env: tuple[tuple[str, Any], ...] = ()
+    """EnvConfig fields the policy is played under (:data:`POLICY_ENVS`; empty: the job's env)."""
 
     def resolve(self) -> type:
         """The policy class of :attr:`target`, after checking that its module may be imported and
@@ -193,7 +217,7 @@ def _named(text: str, target: str, kwargs: dict[str, Any], has_args: bool) -> Po
     display = text if has_args else target
     if target in POLICIES:
         builtin, defaults = POLICIES[target]
-        return PolicySpec(display, builtin, {**defaults, **kwargs})
+        return PolicySpec(display, builtin, {**defaults, **kwargs}, env=tuple(POLICY_ENVS.get(target, {}).items()))
     plugins = plugin_policies()
     if target in plugins:
         return PolicySpec(display, plugins[target], kwargs)

@@ -13,19 +13,21 @@ import csv
 import json
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hydra_env import CLASS_NAMES
+from hydra_env.bench.costs import training_costs
 from hydra_env.bench.intervals import (BOOTSTRAP_LEVEL, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CellAP, Difference,
                                        cell_intervals, paired_differences)
 from hydra_env.bench.runner import EpisodeResult, job_record
 from hydra_env.metrics import EVAL_IOUS, APTable
 
-__all__ = ["ap_records", "difference_records", "difference_table", "domain_score_table", "markdown_table",
-           "routing_accuracy", "summarise", "write_outputs"]
+__all__ = ["ap_records", "difference_records", "difference_table", "domain_score_table", "intermediate_shares",
+           "markdown_table", "routing_accuracy", "summarise", "write_outputs"]
 
 COLUMNS = (*CLASS_NAMES, "total")
 
@@ -83,16 +85,29 @@ def routing_accuracy(results: Sequence[EpisodeResult]) -> dict[str, float]:
     return {p: float(np.mean(h)) for p, h in hits.items() if h}
 
 
-def domain_score_table(results: Sequence[EpisodeResult]) -> dict[tuple[float, str], dict[str, float]]:
-    """(noise, kind) -> mean / max / min / n of S_domain over every (agent, frame) a HyDRA policy scored."""
-    scores: dict[tuple[float, str], list[float]] = defaultdict(list)
+def domain_score_table(results: Sequence[EpisodeResult]) -> dict[tuple[float, str, str], dict[str, float]]:
+    """(noise, policy, kind) -> mean / max / min / n of S_domain over every (agent, frame) a HyDRA
+    policy scored (``hydra`` and ``hydra_heal`` apart: aligned kinds score otherwise)."""
+    scores: dict[tuple[float, str, str], list[float]] = defaultdict(list)
     for r in results:
         for s in r.steps:
             for a, v in s.domain_scores.items():
                 if a in s.kinds:
-                    scores[(r.job.noise, s.kinds[a])].append(v)
+                    scores[(r.job.noise, r.policy, s.kinds[a])].append(v)
     return {k: {"mean": float(np.mean(v)), "max": float(np.max(v)), "min": float(np.min(v)), "n": len(v)}
             for k, v in sorted(scores.items())}
+
+
+def intermediate_shares(results: Sequence[EpisodeResult]) -> dict[tuple[str, str], float]:
+    """(policy, true kind) -> share of that kind's agent-frames a scoring (HyDRA) policy routed
+    INTERMEDIATE (where the domain classifier's verdict shows)."""
+    routed: dict[tuple[str, str], list[bool]] = defaultdict(list)
+    for r in results:
+        for s in r.steps:
+            for a in s.domain_scores:
+                if a in s.kinds and a in s.routes:
+                    routed[(r.policy, s.kinds[a])].append(s.routes[a] == "INTERMEDIATE")
+    return {k: float(np.mean(v)) for k, v in sorted(routed.items())}
 
 
 def summarise(results: Sequence[EpisodeResult], resamples: int = BOOTSTRAP_RESAMPLES,
@@ -120,6 +135,8 @@ def summarise(results: Sequence[EpisodeResult], resamples: int = BOOTSTRAP_RESAM
         "step_ms": {k: float(np.median(v)) for k, v in steps_ms.items()},
         "routing_accuracy": routing_accuracy(results),
         "domain_scores": domain_score_table(results),
+        "intermediate_shares": intermediate_shares(results),
+        "training_cost": training_costs({r.policy for r in results}),
         "iterations": {k: {"mean": float(np.mean(v)), "max": int(np.max(v)), "n": len(v)} for k, v in iters.items()},
     }
 
@@ -168,10 +185,19 @@ def report_markdown(summary: dict[str, Any], command: str = "") -> str:
                 "| policy | accuracy |", "|---|---|"]
         out += [f"| {p} | {a:.3f} |" for p, a in sorted(summary["routing_accuracy"].items())] + [""]
     if summary["domain_scores"]:
-        out += ["**Domain scores S_domain** (HyDRA, per true kind)", "", "| noise | kind | mean | max | min | n |",
-                "|---|---|---|---|---|---|"]
-        out += [f"| {n:g} | {k} | {v['mean']:.3f} | {v['max']:.3f} | {v['min']:.3f} | {v['n']} |"
-                for (n, k), v in summary["domain_scores"].items()] + [""]
+        shares = summary.get("intermediate_shares", {})
+        out += ["**Domain scores S_domain** (HyDRA policies, per true kind; routed INTERMEDIATE: share of that "
+                "kind's agent-frames)", "", "| noise | policy | kind | mean | max | min | n |", "|---|---|---|---|---|---|---|"]
+        out += [f"| {n:g} | {p} | {k} | {v['mean']:.3f} | {v['max']:.3f} | {v['min']:.3f} | {v['n']} |"
+                for (n, p, k), v in summary["domain_scores"].items()] + [""]
+        if shares:
+            out += ["| policy | kind | routed INTERMEDIATE |", "|---|---|---|"]
+            out += [f"| {p} | {k} | {v:.3f} |" for (p, k), v in shares.items()] + [""]
+    if summary.get("training_cost"):
+        out += ["**Training for a new agent kind** (from the zoo's cards; minutes on the 2-core CPU it was trained on)", "",
+                "| method | kind | steps | minutes | what it trains |", "|---|---|---|---|---|"]
+        out += [f"| {c.method} | {c.kind} | {c.steps} | {c.minutes:.1f} | {c.note} |" for c in summary["training_cost"]]
+        out += [""]
     if summary["iterations"]:
         out += ["**Pose-graph iterations**", "", "| noise | policy | operator | mean | max | n |", "|---|---|---|---|---|---|"]
         out += [f"| {n:g} | {p} | {op} | {v['mean']:.1f} | {v['max']} | {v['n']} |"
@@ -249,8 +275,11 @@ def write_outputs(results: Sequence[EpisodeResult], out: Path, command: str = ""
         "step_ms_median": [{"preset": k[0], "noise": k[1], "tag": k[2], "policy": k[3], "ms": v}
                            for k, v in summary["step_ms"].items()],
         "routing_accuracy": summary["routing_accuracy"],
-        "domain_scores": [{"noise": k[0], "kind": k[1], **v} for k, v in summary["domain_scores"].items()],
+        "domain_scores": [{"noise": k[0], "policy": k[1], "kind": k[2], **v} for k, v in summary["domain_scores"].items()],
+        "intermediate_shares": [{"policy": k[0], "kind": k[1], "share": v}
+                                for k, v in summary["intermediate_shares"].items()],
         "iterations": [{"noise": k[0], "policy": k[1], "operator": k[2], **v} for k, v in summary["iterations"].items()],
+        "training_cost": [asdict(c) for c in summary["training_cost"]],
     }
     (out / "results.json").write_text(json.dumps(payload, indent=1, default=float))
     (out / "report.md").write_text(report_markdown(summary, command))

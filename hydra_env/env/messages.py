@@ -63,18 +63,21 @@ class MessageCache:
     runs; other models load from the zoo on first use. All models run in eval mode, no autograd.
     After each miss of either cache, ``heap_trimmer`` returns the malloc heap's free pages when
     the RSS beyond the caches' bytes has grown by ``heap_slack`` since its last trim (None: never;
-    see :mod:`hydra_env.runtime`).
+    see :mod:`hydra_env.runtime`). ``aligners`` names zoo aligners trained for ``ego_model``: a
+    message of an aligner's sender model is aligned by it (for stage 1 and the local decoding)
+    instead of adapted.
     """
 
     def __init__(self, source: FrameSource, ego_model: str = "pp-d0-s0", cache_entries: int = 4096,
                  zoo_dir: str | None = None, score_threshold: float = 0.1, cache_mb: float | None = 1024.0,
-                 heap_slack: int | None = HEAP_SLACK) -> None:
+                 heap_slack: int | None = HEAP_SLACK, aligners: Sequence[str] = ()) -> None:
         self.source = source
         self.zoo_dir = zoo_dir
         self.score_threshold = score_threshold
         self.collaborative = zoo.load_collaborative(ego_model, zoo_dir)
         self.ego_info: ModelInfo = self.collaborative.info
         self._models: dict[str, Detector] = {ego_model: self.collaborative.detector}
+        self.aligners = _load_aligners(aligners, ego_model, zoo_dir)
         self.heap_trimmer = HeapTrimmer(heap_slack)
         self.cache = LRUCache(cache_entries, None if cache_mb is None else int(cache_mb * 2**20),
                               offheap_min_bytes=OFFHEAP_MIN_BYTES, on_miss=self._after_miss)
@@ -138,6 +141,9 @@ class MessageCache:
     def local_decoding(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> Detections:
         """B_pred: the ego's collaborative path on that message's map alone (through ``adapt``)."""
         def compute() -> Detections:
+            if model in self.aligners:
+                mapped = self.adapted(sequence, index, agent_index, model, domain)
+                return self.collaborative.decode_alone(mapped, self.score_threshold)
             msg = self.message(sequence, index, agent_index, model, domain)
             return self.collaborative.local_decode(msg.features, msg.info, self.score_threshold)
 
@@ -145,8 +151,12 @@ class MessageCache:
 
     @torch.no_grad()
     def adapted(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> torch.Tensor:
-        """The message's map resampled to the ego's grid and channels (what a naive ego fuses)."""
+        """The message's map in the ego's grid and channels: through its model's aligner if one is
+        loaded, else resampled and padded / cut (what a naive ego fuses)."""
         msg = self.message(sequence, index, agent_index, model, domain)
+        if model in self.aligners:
+            return self.cache.get(("aligned", sequence, index, agent_index, model, domain),
+                                  lambda: self.aligners[model](msg.features))
         if msg.info.feature_channels == self.ego_info.feature_channels and msg.info.feature_grid == self.ego_info.feature_grid:
             return msg.features  # same shape: adapt is the identity, nothing to cache twice
 
@@ -185,3 +195,20 @@ class MessageCache:
         ego_features = self.ego_message(sequence, index, domain).features
         maps = [self.adapted(sequence, index, a, m, d) for a, m, d in members]
         return self.collaborative.fuse(ego_features, maps, poses, self.score_threshold)
+
+
+def _load_aligners(names: Sequence[str], ego_model: str, zoo_dir: str | None) -> dict[str, torch.nn.Module]:
+    """Sender model -> loaded aligner for each name (``ValueError`` naming ``feature_aligners`` when one
+    is trained for another ego or two align the same sender)."""
+    from hydra_env.perception.aligner_zoo import load_aligner
+
+    out: dict[str, torch.nn.Module] = {}
+    for name in names:
+        card, aligner = load_aligner(name, zoo_dir)
+        if card.receiver != ego_model:
+            raise ValueError(f"EnvConfig.feature_aligners: {name!r} aligns {card.sender!r} to {card.receiver!r}, "
+                             f"not to the env's ego_model {ego_model!r}")
+        if card.sender in out:
+            raise ValueError(f"EnvConfig.feature_aligners: two aligners for sender {card.sender!r} ({name!r} and another)")
+        out[card.sender] = aligner.requires_grad_(False)
+    return out

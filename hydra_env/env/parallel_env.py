@@ -189,7 +189,8 @@ class HydraParallelEnv(ParallelEnv):
         if source is not None:
             _check_source_sizes(self.config, source)
         self.messages = MessageCache(self.source, self.config.ego_model, self.config.cache_entries,
-                                     self.config.zoo_dir, self.config.score_threshold, self.config.cache_mb)
+                                     self.config.zoo_dir, self.config.score_threshold, self.config.cache_mb,
+                                     aligners=self.config.feature_aligners)
         ego = self.messages.ego_info
         self.ego_domain = ego.domain
         self._check_domains()  # also fails now on an unknown model

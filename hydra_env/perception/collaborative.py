@@ -101,7 +101,11 @@ class CollaborativeModel(nn.Module):
     @torch.no_grad()
     def local_decode(self, features: torch.Tensor, source: ModelInfo, score_threshold: float = 0.1) -> Detections:
         """B_pred: the ego's collaborative path on one received map alone, in the sender's frame."""
+        return self.decode_alone(adapt_to(features, source, self.info), score_threshold)
+
+    @torch.no_grad()
+    def decode_alone(self, mapped: torch.Tensor, score_threshold: float = 0.1) -> Detections:
+        """The collaborative path on one map already in the ego's shape (adapted or aligned), alone."""
         self.eval()
-        mapped = adapt_to(features, source, self.info)
         outputs, _ = self.fused_outputs([mapped[None]], [np.zeros((0, 3))])
         return decode_head(outputs[0], self.info.feature_grid, score_threshold)

@@ -49,7 +49,7 @@ from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.types import ModelInfo
 
-__all__ = ["CARD_SCHEME", "MODEL_NAME_PATTERN", "ZOO_DIR", "ZOO_ENV_VAR", "ZOO_SPECS", "zoo_root", "ModelCard",
+__all__ = ["BASELINE_MODELS", "CARD_SCHEME", "MODEL_NAME_PATTERN", "ZOO_DIR", "ZOO_ENV_VAR", "ZOO_SPECS", "zoo_root", "ModelCard",
            "ZooError", "ZooSpec", "available", "card", "card_sha256", "check_model_name", "check_state_dict",
            "load", "load_collaborative", "read_bytes", "read_json_object", "save", "upgrade_card", "write_atomic"]
 
@@ -97,6 +97,13 @@ ZOO_SPECS: dict[str, ZooSpec] = {
     "second-d0-s3": ZooSpec("second", "d0", 3, "X_S: architecture-heterogeneous (SECOND)", steps=3000),
     "voxelnet-d0-s4": ZooSpec("voxelnet", "d0", 4, "X_V: architecture-heterogeneous (VoxelNet)", steps=3000),
 }
+
+
+BASELINE_MODELS: dict[str, str] = {
+    "e2e-pp-d0-s0": "the E2E baseline's collaborative model: the ego's detector (frozen), a fusion net and head "
+                    "trained jointly with every kind's aligner (hydra-env train-e2e; not part of train-zoo)",
+}
+"""Zoo models of the trained baselines, trained by ``hydra-env train-baselines`` rather than ``train-zoo``."""
 
 
 class ZooError(RuntimeError):

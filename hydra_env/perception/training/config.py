@@ -7,7 +7,7 @@ from typing import Any
 
 from hydra_env.data.synthetic import DatasetConfig
 
-__all__ = ["COLLAB_STEPS", "FUSION_HEAD_LR_SCALE", "FUSION_RESIDUAL", "FUSION_STEPS", "FUSION_VAL_GROUPS", "FUSION_WEIGHTING", "TrainConfig", "TRAIN_DATA_SEED", "VAL_DATA_SEED"]
+__all__ = ["ALIGNER_STEPS", "ALIGNER_TRAIN_SEQUENCES", "COLLAB_STEPS", "E2E_STEPS", "E2E_TRAIN_SEQUENCES", "FUSION_HEAD_LR_SCALE", "FUSION_RESIDUAL", "FUSION_STEPS", "FUSION_VAL_GROUPS", "FUSION_WEIGHTING", "TrainConfig", "TRAIN_DATA_SEED", "VAL_DATA_SEED"]
 
 TRAIN_DATA_SEED = 1000
 """Dataset seed of the training split (every model of one domain sees the same scenes)."""
@@ -26,6 +26,14 @@ FUSION_HEAD_LR_SCALE = 1.0
 0 keeps it the detector's head (HEAL's backward alignment)."""
 FUSION_VAL_GROUPS = 150
 """Validation groups per collaborator count after the fusion stage (``--fusion-val-groups``)."""
+ALIGNER_STEPS = 1200
+"""Default steps of one HEAL aligner (``hydra-env train-aligner --steps``)."""
+ALIGNER_TRAIN_SEQUENCES = 10
+"""Default training sequences whose maps an aligner's training caches."""
+E2E_STEPS = 1500
+"""Default steps of the E2E baseline (``hydra-env train-e2e --steps``)."""
+E2E_TRAIN_SEQUENCES = 6
+"""Default training sequences whose maps (every kind's) the E2E training caches."""
 VAL_DATA_SEED = 9000
 """Dataset seed of the held-out validation split (scenarios never seen in training)."""
 

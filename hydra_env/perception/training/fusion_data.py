@@ -15,7 +15,7 @@ clean poses in the ego frame.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +29,7 @@ from hydra_env.perception.detector import Detector
 from hydra_env.perception.grid import base_frame_points, crop_to_range
 from hydra_env.perception.types import Detections
 
-__all__ = ["CachedFrame", "FusionGroup", "cache_frames", "draw_groups", "group_truth", "member_boxes", "neighbours",
+__all__ = ["CachedFrame", "FusionGroup", "cache_frames", "cache_kinds", "draw_groups", "group_truth", "member_boxes", "neighbours",
            "relative_poses"]
 
 
@@ -67,25 +67,39 @@ def cache_frames(config: DatasetConfig | FrameSource, detector: Detector, domain
                  score_threshold: float = 0.1, progress: bool = True) -> list[CachedFrame]:
     """Encode every agent of every ``frame_stride``-th frame of the sequences of ``config`` (generated)
     or of a frame source (e.g. a recorded dataset, ``hydra_env.data.formats.open_dataset``) with ``detector``."""
+    return cache_kinds(config, {"": (detector, domain)}, frame_stride, score_threshold, progress)[""]
+
+
+@torch.no_grad()
+def cache_kinds(config: DatasetConfig | FrameSource, encoders: Mapping[str, tuple[Detector, str]],
+                frame_stride: int = 3, score_threshold: float = 0.1,
+                progress: bool = True) -> dict[str, list[CachedFrame]]:
+    """:func:`cache_frames` for several agent kinds at once, ``encoders``: kind -> (detector, its
+    scans' domain); each frame is generated (ray-cast) once and every agent encoded by every kind,
+    so ``out[kind][i]`` are the same frame's agents as seen by each kind."""
     dataset = config if isinstance(config, FrameSource) else SyntheticDataset(config)
-    if domain not in dataset.config.domains:
-        raise ValueError(f"cache_frames: domain {domain!r} is not among the dataset's domains {dataset.config.domains}")
-    grid = detector.info.feature_grid
-    detector.eval()
-    out: list[CachedFrame] = []
+    for kind, (detector, domain) in encoders.items():
+        if domain not in dataset.config.domains:
+            raise ValueError(f"cache_frames: domain {domain!r} of {kind or detector.info.name!r} is not among the "
+                             f"dataset's domains {dataset.config.domains}")
+        detector.eval()
+    out: dict[str, list[CachedFrame]] = {kind: [] for kind in encoders}
     index = [(s, t) for s in range(dataset.num_sequences) for t in range(0, dataset.sequence_length(s), frame_stride)]
     for s, t in tqdm(index, desc="encode frames", unit="frame", disable=not progress):
         frame = dataset.frame(s, t)
-        maps, dets = [], []
-        for a in range(frame.num_agents):
-            points = crop_to_range(base_frame_points(frame.scan(a, domain).points, frame.agent_sensor_heights[a]), grid)
-            f = detector.encode(points)
-            maps.append(f.to(torch.float16))
-            dets.append(detector.decode(f, score_threshold))
-        counts = np.stack([frame.object_point_counts([a], domain) for a in range(frame.num_agents)])
-        out.append(CachedFrame(frame.agent_poses.copy(), torch.stack(maps), tuple(dets), frame.agent_ids.copy(), frame.agent_types.copy(),
-                               frame.object_boxes.copy(), frame.object_labels.astype(np.int64), frame.object_ids.copy(),
-                               counts))
+        for kind, (detector, domain) in encoders.items():
+            grid = detector.info.feature_grid
+            maps, dets = [], []
+            for a in range(frame.num_agents):
+                points = crop_to_range(base_frame_points(frame.scan(a, domain).points, frame.agent_sensor_heights[a]),
+                                       grid)
+                f = detector.encode(points)
+                maps.append(f.to(torch.float16))
+                dets.append(detector.decode(f, score_threshold))
+            counts = np.stack([frame.object_point_counts([a], domain) for a in range(frame.num_agents)])
+            out[kind].append(CachedFrame(frame.agent_poses.copy(), torch.stack(maps), tuple(dets), frame.agent_ids.copy(),
+                                         frame.agent_types.copy(), frame.object_boxes.copy(),
+                                         frame.object_labels.astype(np.int64), frame.object_ids.copy(), counts))
     return out
 
 

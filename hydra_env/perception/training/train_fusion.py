@@ -20,16 +20,12 @@ written every ``checkpoint_every`` steps and a rerun of the same command continu
 from __future__ import annotations
 
 import json
-import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save
-from tqdm.auto import tqdm
 
 from hydra_env.data.synthetic import DatasetConfig
 from hydra_env.metrics import APTable, DetectionAccumulator
@@ -41,6 +37,7 @@ from hydra_env.perception.training.config import (FUSION_HEAD_LR_SCALE, FUSION_R
                                                   VAL_DATA_SEED)
 from hydra_env.perception.training.fusion_data import (CachedFrame, FusionGroup, cache_frames, draw_groups, group_truth,
                                                        member_boxes, relative_poses)
+from hydra_env.perception.training.loop import LoopSettings, optimise
 from hydra_env.perception.training.train_collaborative import foreground_target, perturb_poses
 from hydra_env.perception.types import Detections
 
@@ -168,43 +165,6 @@ def evaluate_groups(model: CollaborativeModel, frames: Sequence[CachedFrame], gr
     return {name: a.table() for name, a in accs.items()}
 
 
-def _checkpoint_paths(run: Path) -> tuple[Path, Path]:
-    return run / "checkpoint.safetensors", run / "checkpoint.json"
-
-
-def _save_checkpoint(run: Path, model: CollaborativeModel, optim: torch.optim.Optimizer, step: int,
-                     rng: np.random.Generator, elapsed: float) -> None:
-    """Weights + optimiser moments (safetensors) and step/RNG state (JSON), each written atomically."""
-    weights, state_path = _checkpoint_paths(run)
-    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()
-               if not k.startswith("detector.")}
-    for i, group in enumerate(optim.state_dict()["state"].values()):
-        for key, value in group.items():
-            if torch.is_tensor(value):
-                tensors[f"optim.{i}.{key}"] = value.detach().contiguous().reshape(value.shape)
-    zoo.write_atomic(weights, save(tensors))
-    zoo.write_atomic(state_path, json.dumps({"step": step, "elapsed_s": elapsed, "rng": rng.bit_generator.state}).encode())
-
-
-def _load_checkpoint(run: Path, model: CollaborativeModel, optim: torch.optim.Optimizer,
-                     rng: np.random.Generator) -> tuple[int, float]:
-    weights, state_path = _checkpoint_paths(run)
-    if not (weights.exists() and state_path.exists()):
-        return 0, 0.0
-    tensors = load_file(str(weights))
-    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=False)
-    opt_state = optim.state_dict()
-    params = list(opt_state["state"].keys()) or list(range(sum(len(g["params"]) for g in opt_state["param_groups"])))
-    for i, pid in enumerate(params):
-        group = {k.split(".", 2)[2]: v for k, v in tensors.items() if k.startswith(f"optim.{i}.")}
-        if group:
-            opt_state["state"][pid] = group
-    optim.load_state_dict(opt_state)
-    state = json.loads(state_path.read_text())
-    rng.bit_generator.state = state["rng"]
-    return int(state["step"]), float(state["elapsed_s"])
-
-
 def fusion_options_of(cfg: FusionTrainConfig) -> dict:
     """The PyramidFusion keyword arguments ``cfg`` asks for (what the zoo card records)."""
     return {"weighting": cfg.weighting, "residual": cfg.residual, **cfg.fusion_options}
@@ -250,41 +210,20 @@ def train_fusion(cfg: FusionTrainConfig, progress: bool = True, zoo_dir: str | N
     optim = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=1e-2)
     sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=[g["lr"] for g in groups], total_steps=cfg.steps,
                                                 pct_start=0.05)
-    start, elapsed = _load_checkpoint(run, model, optim, rng)
-    with warnings.catch_warnings():  # fast-forwarding the schedule of a resumed run, before any optimizer step
-        warnings.simplefilter("ignore", UserWarning)
-        for _ in range(start):
-            sched.step()
-    log = (run / "log.jsonl").open("a")
-    t0 = time.time() - elapsed
-    step = start
-    for step in tqdm(range(start + 1, cfg.steps + 1), desc="fusion", initial=start, total=cfg.steps,
-                     disable=not progress):
+    def step_loss() -> dict[str, torch.Tensor]:
         model.train()
         det.eval()
         if cfg.head_lr_scale == 0:
             model.fused_head.eval()  # frozen: its BN keeps the detector's statistics
         batch = draw_groups(frames, rng, cfg.batch_size, cfg.max_collaborators, alone_fraction=cfg.alone_fraction)
         sigmas = rng.choice(np.asarray(cfg.pose_noise_levels, dtype=np.float64), size=len(batch))
-        losses = fusion_batch_loss(model, frames, batch, sigmas, rng)
-        optim.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(params, 10.0)
-        optim.step()
-        sched.step()
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            log.write(json.dumps({"step": step, "time_s": round(time.time() - t0, 1),
-                                  **{k: round(v.item(), 5) for k, v in losses.items()}}) + "\n")
-            log.flush()
-        over_time = cfg.max_minutes is not None and time.time() - t0 > 60 * cfg.max_minutes
-        if step % cfg.checkpoint_every == 0 or over_time:
-            _save_checkpoint(run, model, optim, step, rng, time.time() - t0)
-        if over_time:
-            break
-    log.close()
-    metrics: dict = {"steps_done": step, "train_minutes": round((time.time() - t0) / 60, 1)}
+        return fusion_batch_loss(model, frames, batch, sigmas, rng)
+
+    settings = LoopSettings(cfg.steps, cfg.log_every, cfg.checkpoint_every, cfg.max_minutes, "fusion", progress,
+                            skip_prefixes=("detector.",))
+    step, seconds = optimise(run, model, optim, sched, params, rng, settings, step_loss)
+    metrics: dict = {"steps_done": step, "train_minutes": round(seconds / 60, 1)}
     if step >= cfg.steps:
-        _save_checkpoint(run, model, optim, step, rng, time.time() - t0)
         vrng = np.random.default_rng([cfg.seed, 93])
         for k in (0, 1, 2, 3):
             groups = draw_groups(val_frames, vrng, cfg.val_groups, exactly=k, alone_fraction=0.0, cav_ego=True) if k \

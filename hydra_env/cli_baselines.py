@@ -1,0 +1,127 @@
+"""``hydra-env train-aligner``, ``train-e2e`` and ``train-baselines``: the paper's trained baselines.
+
+HEAL's backward alignment trains one aligner per heterogeneous kind against the ego's frozen fusion
+net and head (:mod:`hydra_env.perception.training.train_aligner`); E2E training fits one fusion net
+and head jointly with the kinds' aligners (:mod:`hydra_env.perception.training.train_e2e`).
+``train-baselines`` reproduces every shipped baseline model (the sibling of ``train-zoo``, which
+trains the detectors and the ego's fusion net they build on). Each saves to the zoo with a card
+holding the command that reproduces it, its steps, minutes and validation figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_commands"]
+
+_HEAL_KINDS = ("pp-d0-s7", "pp-d1-s1", "pp-d2-s2", "second-d0-s3", "voxelnet-d0-s4")
+_E2E_KINDS = _HEAL_KINDS
+
+
+def _print_validation(name: str, validation: dict[str, Any]) -> None:
+    rows = [(k, v) for k, v in validation.items() if isinstance(v, dict) and "ap" in v]
+    for label, table in rows:
+        print(f"{name} {label:<16}" + "  ".join(f"AP@{iou}={table['ap'][iou]['total']:.3f}" for iou in ("0.5", "0.7")))
+
+
+def _cmd_train_aligner(args: argparse.Namespace) -> int:
+    from hydra_env.perception.aligner_zoo import save_aligner
+    from hydra_env.perception.training.config import ALIGNER_TRAIN_SEQUENCES
+    from hydra_env.perception.training.train_aligner import AlignerTrainConfig, train_aligner
+
+    cfg = AlignerTrainConfig(sender=args.sender, receiver=args.receiver, steps=args.steps,
+                             train_sequences=args.train_sequences or ALIGNER_TRAIN_SEQUENCES, seed=args.seed, max_minutes=args.max_minutes,
+                             out_dir=str(args.out_dir))
+    aligner, metrics, run = train_aligner(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
+    if metrics["steps_done"] < cfg.steps:
+        print(f"stopped after {metrics['steps_done']} of {cfg.steps} steps (--max-minutes); rerun to resume from {run}")
+        return 0
+    command = (f"hydra-env train-aligner {cfg.sender} --receiver {cfg.receiver} --steps {cfg.steps} "
+               f"--train-sequences {cfg.train_sequences} --seed {cfg.seed}")
+    validation = metrics.pop("validation")
+    card = save_aligner(aligner, cfg.name, "heal", command, metrics, validation, root=args.zoo_dir)
+    _print_validation(cfg.name, validation)
+    print(f"{cfg.name}: aligned / H_P local decoding {validation['aligned_over_h_p']}; "
+          f"{metrics['train_minutes']} min; saved ({card.num_parameters} parameters)")
+    return 0
+
+
+def _cmd_train_e2e(args: argparse.Namespace) -> int:
+    from hydra_env.perception.training.config import E2E_TRAIN_SEQUENCES
+    from hydra_env.perception.training.train_e2e import E2ETrainConfig, save_e2e, train_e2e
+
+    cfg = E2ETrainConfig(base=args.base, kinds=tuple(args.kinds), name=args.name, steps=args.steps,
+                         train_sequences=args.train_sequences or E2E_TRAIN_SEQUENCES, seed=args.seed, max_minutes=args.max_minutes,
+                         out_dir=str(args.out_dir))
+    model, metrics, run = train_e2e(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
+    if metrics["steps_done"] < cfg.steps:
+        print(f"stopped after {metrics['steps_done']} of {cfg.steps} steps (--max-minutes); rerun to resume from {run}")
+        return 0
+    command = (f"hydra-env train-e2e --base {cfg.base} --kinds {' '.join(cfg.kinds)} --name {cfg.name} "
+               f"--steps {cfg.steps} --train-sequences {cfg.train_sequences} --seed {cfg.seed}")
+    save_e2e(model, cfg, metrics, command, zoo_dir=args.zoo_dir)
+    for k, tables in metrics["validation"].items():
+        _print_validation(f"{cfg.name} {k}", tables)
+    print(f"{cfg.name}: {metrics['train_minutes']} min; saved with aligners for {', '.join(cfg.kinds)}")
+    return 0
+
+
+def _cmd_train_baselines(args: argparse.Namespace) -> int:
+    for sender in args.heal_kinds:
+        ns = argparse.Namespace(**{**vars(args), "sender": sender, "receiver": "pp-d0-s0", "steps": args.aligner_steps})
+        _cmd_train_aligner(ns)
+    if not args.no_e2e:
+        ns = argparse.Namespace(**{**vars(args), "base": "pp-d0-s0", "kinds": list(_E2E_KINDS),
+                                   "name": "e2e-pp-d0-s0", "steps": args.e2e_steps})
+        _cmd_train_e2e(ns)
+    return 0
+
+
+def _common(p: argparse.ArgumentParser, positive_int: Callable[[str], int]) -> None:
+    p.add_argument("--train-sequences", type=positive_int, default=None,
+                   help="sequences (30 frames) of the training split whose maps are cached (default: the config's)")
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop with a checkpoint after this many minutes; rerun the same command to resume")
+    p.add_argument("--out-dir", type=Path, default=Path("runs"), help="folder for runs: checkpoints, log.jsonl")
+    p.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder to read and save into (default: the package's)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def add_commands(sub: argparse._SubParsersAction, command: Callable[..., argparse.ArgumentParser],
+                 positive_int: Callable[[str], int]) -> None:
+    """Add the three commands to ``sub`` (``command`` makes a subparser with the CLI's formatter)."""
+    from hydra_env.perception.training.config import ALIGNER_STEPS, E2E_STEPS
+    al = command(sub, "train-aligner", help="HEAL baseline: train one kind's aligner to the ego's frozen fusion net",
+                 description="HEAL's backward alignment: the ego's fusion net and fused head stay frozen; SENDER's "
+                             "encoder stays as shipped and a small aligner behind it is trained, each agent alone, "
+                             "with the frozen head's detection loss. Saves <zoo>/aligners/heal-SENDER with its card.")
+    al.add_argument("sender", help="zoo model of the kind to align (e.g. second-d0-s3)")
+    al.add_argument("--receiver", default="pp-d0-s0", help="the ego's collaborative zoo model (frozen)")
+    al.add_argument("--steps", type=positive_int, default=ALIGNER_STEPS, help="optimizer steps")
+    _common(al, positive_int)
+    al.set_defaults(func=_cmd_train_aligner)
+
+    e2e = command(sub, "train-e2e", help="E2E baseline: one fusion net and head trained jointly with every kind",
+                  description="The paper's E2E training row: each kind's shipped encoder (frozen) with a trainable "
+                              "aligner, one fusion net and one fused head (started from --base's) trained together "
+                              "on groups of mixed kinds. Saves the collaborative model --name and e2e-KIND aligners.")
+    e2e.add_argument("--base", default="pp-d0-s0", help="the ego's collaborative zoo model it starts from")
+    e2e.add_argument("--kinds", nargs="+", default=list(_E2E_KINDS), help="heterogeneous kinds trained with it")
+    e2e.add_argument("--name", default="e2e-pp-d0-s0", help="zoo name of the E2E collaborative model")
+    e2e.add_argument("--steps", type=positive_int, default=E2E_STEPS, help="optimizer steps")
+    _common(e2e, positive_int)
+    e2e.set_defaults(func=_cmd_train_e2e)
+
+    tb = command(sub, "train-baselines", help="train every shipped baseline model (HEAL aligners, E2E)",
+                 description="Reproduce the shipped trained baselines: one HEAL aligner per heterogeneous kind, then "
+                             "the E2E model with its aligners (train-zoo's sibling; needs the zoo's detectors).")
+    tb.add_argument("--heal-kinds", nargs="*", default=list(_HEAL_KINDS), help="kinds to align (HEAL)")
+    tb.add_argument("--aligner-steps", type=positive_int, default=ALIGNER_STEPS, help="optimizer steps per aligner")
+    tb.add_argument("--e2e-steps", type=positive_int, default=E2E_STEPS, help="optimizer steps of the E2E model")
+    tb.add_argument("--no-e2e", action="store_true", help="HEAL aligners only")
+    _common(tb, positive_int)
+    tb.set_defaults(func=_cmd_train_baselines)

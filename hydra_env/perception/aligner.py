@@ -1,0 +1,72 @@
+"""A learned feature aligner: makes another agent kind's BEV map *speak* the ego's feature language.
+
+HEAL's backward alignment (Lu et al., ICLR 2024) keeps the ego's fusion net and head frozen and
+trains, per new agent kind, what turns that kind's features into maps the frozen net decodes. Here
+the kind's shipped encoder stays as it is and a small :class:`FeatureAligner` is trained behind it
+(the paper's E2E baseline trains the same aligners jointly with the fusion net instead):
+
+1. the sender's map is resampled onto the receiver's grid (bilinear, metric cell centres,
+   :func:`hydra_env.perception.adapt.resample_grid`), so a VoxelNet's 1.2 m cells meet the ego's
+   0.8 m ones before anything is learned;
+2. a 1x1 projection to ``hidden`` channels, ``blocks`` depthwise-separable residual blocks (the
+   fusion net's own block, cheap at full resolution on a CPU), and a 1x1 output to the receiver's
+   channels with a ReLU (the encoders' maps are non-negative).
+
+Unlike :func:`hydra_env.perception.adapt.adapt` (shapes fit, semantics do not), an aligner is trained
+with the receiver's detection loss, so its output means what the ego's own map means.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from hydra_env.perception.adapt import resample_grid
+from hydra_env.perception.fusion import Conv1x1, SeparableBlock
+from hydra_env.perception.types import ModelInfo
+
+__all__ = ["ALIGNER_OPTIONS", "FeatureAligner"]
+
+ALIGNER_OPTIONS: dict[str, int] = {"hidden": 64, "blocks": 1}
+"""Default width and depth of an aligner (13 k parameters for a 128-channel sender; a second block
+cost 25 % more per training step on 2 threads)."""
+
+
+class FeatureAligner(nn.Module):
+    """Sender map ``(C_s, H_s, W_s)`` (or a batch) on the sender's grid -> ``(C_t, H_t, W_t)`` on the receiver's."""
+
+    def __init__(self, source: ModelInfo, target: ModelInfo, hidden: int = ALIGNER_OPTIONS["hidden"],
+                 blocks: int = ALIGNER_OPTIONS["blocks"]) -> None:
+        super().__init__()
+        for name, value, low in (("hidden", hidden, 1), ("blocks", blocks, 0)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"FeatureAligner: {name} must be an int >= {low}; got {value!r}")
+        self.source = source
+        self.target = target
+        self.hidden = hidden
+        self.num_blocks = blocks
+        self.project = Conv1x1(source.feature_channels, hidden)
+        nn.init.kaiming_normal_(self.project.weight, mode="fan_in", nonlinearity="relu")
+        nn.init.zeros_(self.project.bias)
+        self.blocks = nn.Sequential(*(SeparableBlock(hidden) for _ in range(blocks)))
+        self.out = Conv1x1(hidden, target.feature_channels)
+        nn.init.kaiming_normal_(self.out.weight, mode="fan_in", nonlinearity="relu")
+        nn.init.zeros_(self.out.bias)
+
+    def options(self) -> dict[str, Any]:
+        """The constructor's width and depth (what an aligner card records)."""
+        return {"hidden": self.hidden, "blocks": self.num_blocks}
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        single = features.ndim == 3
+        x = features.unsqueeze(0) if single else features
+        grid = self.source.feature_grid
+        if x.ndim != 4 or tuple(x.shape[1:]) != (self.source.feature_channels, grid.ny, grid.nx):
+            raise ValueError(f"FeatureAligner of {self.source.name}: the map must be ({self.source.feature_channels}, "
+                             f"{grid.ny}, {grid.nx}) or a batch of them; got {tuple(features.shape)}")
+        x = resample_grid(x.float(), grid, self.target.feature_grid).contiguous()
+        y = self.blocks(self.project(x).relu_())
+        out = self.out(y).relu_()
+        return out.squeeze(0) if single else out

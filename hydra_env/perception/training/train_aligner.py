@@ -1,0 +1,198 @@
+"""HEAL's backward alignment: train one agent kind's aligner against the ego's frozen fusion net and head.
+
+HEAL (Lu et al., ICLR 2024) adds a new agent kind without touching the collaboration it joins: the
+ego's pyramid fusion and fused head stay frozen, and the new kind's model is trained *alone*
+(single-agent, its own scans and ground truth) through them, with the detection loss on the
+frozen head and the foreground loss on the frozen fusion's confidence maps. The new agent then
+writes maps the ego decodes as its own. Here the kind's shipped encoder stays frozen too and only a
+:class:`~hydra_env.perception.aligner.FeatureAligner` behind it is trained (the cheap variant the
+issue allows), on the kind's maps cached once (:func:`~hydra_env.perception.training.fusion_data.cache_frames`).
+
+Validation (the card's ``validation``): local decoding AP (one agent's map alone through the ego's
+collaborative path, on the validation split) of the aligned kind, of the same kind through the
+naive :func:`~hydra_env.perception.adapt.adapt`, of the kind's own detector, and of an H_P
+(the ego's own encoder) on the same frames, whose AP the aligned kind should approach.
+Resumable like the fusion training (checkpoint every ``checkpoint_every`` steps).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hydra_env.data.synthetic import DatasetConfig
+from hydra_env.metrics import DetectionAccumulator
+from hydra_env.perception import zoo
+from hydra_env.perception.aligner import ALIGNER_OPTIONS, FeatureAligner
+from hydra_env.perception.collaborative import CollaborativeModel
+from hydra_env.perception.fusion import foreground_loss
+from hydra_env.perception.head import build_targets, collate_targets, decode_head, head_loss
+from hydra_env.perception.training.config import ALIGNER_STEPS, ALIGNER_TRAIN_SEQUENCES, TRAIN_DATA_SEED, VAL_DATA_SEED
+from hydra_env.perception.training.fusion_data import CachedFrame, FusionGroup, cache_kinds, group_truth, member_boxes
+from hydra_env.perception.training.loop import LoopSettings, optimise
+from hydra_env.perception.training.train_collaborative import foreground_target
+from hydra_env.perception.types import Detections
+
+__all__ = ["AlignerTrainConfig", "aligner_loss", "evaluate_local_decoding", "train_aligner"]
+
+
+@dataclass(frozen=True)
+class AlignerTrainConfig:
+    """Arguments of ``hydra-env train-aligner`` (one heterogeneous kind against a frozen ego)."""
+
+    sender: str
+    """Zoo name of the agent kind to align (its encoder stays frozen)."""
+    receiver: str = "pp-d0-s0"
+    """Zoo name of the ego's collaborative model (fusion net and fused head stay frozen)."""
+    domain: str | None = None
+    """Domain of the sender's scans; default the sender's training domain (its card)."""
+    steps: int = ALIGNER_STEPS
+    batch_size: int = 4
+    lr: float = 3e-3
+    """Peak learning rate of the one-cycle schedule."""
+    train_sequences: int = ALIGNER_TRAIN_SEQUENCES
+    val_sequences: int = 3
+    frame_stride: int = 3
+    hidden: int = ALIGNER_OPTIONS["hidden"]
+    blocks: int = ALIGNER_OPTIONS["blocks"]
+    seed: int = 0
+    max_minutes: float | None = None
+    """Stop (with a checkpoint) after this much training time; a rerun resumes."""
+    log_every: int = 50
+    checkpoint_every: int = 250
+    out_dir: str = "runs"
+
+    def __post_init__(self) -> None:
+        for name in ("sender", "receiver"):
+            zoo.check_model_name(getattr(self, name))
+        if self.sender == self.receiver:
+            raise ValueError(f"AlignerTrainConfig: the sender must be another kind than the receiver {self.receiver!r}")
+        for name in ("steps", "batch_size", "train_sequences", "val_sequences", "frame_stride", "hidden",
+                     "log_every", "checkpoint_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"AlignerTrainConfig.{name} must be an int >= 1; got {v!r}")
+        if not isinstance(self.blocks, int) or isinstance(self.blocks, bool) or self.blocks < 0:
+            raise ValueError(f"AlignerTrainConfig.blocks must be an int >= 0; got {self.blocks!r}")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
+            raise ValueError(f"AlignerTrainConfig.lr must be a number > 0; got {self.lr!r}")
+
+    @property
+    def name(self) -> str:
+        """The aligner's zoo name: ``heal-<sender>`` for the default receiver, else ``heal-<sender>-to-<receiver>``."""
+        return f"heal-{self.sender}" if self.receiver == "pp-d0-s0" else f"heal-{self.sender}-to-{self.receiver}"
+
+
+def aligner_loss(aligner: FeatureAligner, receiver: CollaborativeModel, frames: Sequence[CachedFrame],
+                 batch: Sequence[FusionGroup]) -> dict[str, torch.Tensor]:
+    """Each agent alone: its aligned map through the receiver's fusion net and fused head; the head's
+    loss on the agent's own ground truth + the fusion's foreground loss (HEAL's single-agent training)."""
+    grid = receiver.info.feature_grid
+    aligned = aligner(torch.stack([frames[g.frame].maps[g.ego] for g in batch]).float())
+    outputs, logits = receiver.fused_outputs([aligned[i : i + 1] for i in range(len(batch))],
+                                             [np.zeros((0, 3))] * len(batch))
+    targets = [build_targets(*group_truth(frames[g.frame], g, grid), grid) for g in batch]
+    fused = head_loss(outputs, collate_targets(targets))
+    fg = torch.stack([foreground_target(member_boxes(frames[g.frame], g)[0], grid) for g in batch])
+    fgl = foreground_loss(logits, fg)
+    return {"total": fused["total"] + fgl, "head": fused["total"].detach(), "foreground": fgl.detach()}
+
+
+@torch.no_grad()
+def evaluate_local_decoding(receiver: CollaborativeModel, frames: Sequence[CachedFrame],
+                            decode: Any, agents: Sequence[tuple[int, int]] | None = None) -> dict[str, Any]:
+    """AP table (as a dict) of ``decode(map (C, H, W)) -> Detections`` on every ``(frame, agent)``
+    alone (default: all agents of all frames), against that agent's own ground truth in the
+    receiver's grid, boxes outside the grid's half side dropped as the env does."""
+    from hydra_env.env.reward import in_range
+
+    grid = receiver.info.feature_grid
+    half = min(grid.x_max, grid.y_max)
+    acc = DetectionAccumulator()
+    pairs = agents if agents is not None else [(i, a) for i, fr in enumerate(frames) for a in range(fr.num_agents)]
+    for i, a in pairs:
+        fr = frames[i]
+        d: Detections = decode(fr.maps[a].float())
+        d = d.select(in_range(d.boxes, half))
+        acc.add_frame(d.boxes, d.scores, d.labels, *group_truth(fr, FusionGroup(i, a, ()), grid))
+    return acc.table().as_dict()
+
+
+def _fused_alone(receiver: CollaborativeModel, mapped: torch.Tensor) -> Detections:
+    """The receiver's collaborative path on one ego-shaped map alone."""
+    outputs, _ = receiver.fused_outputs([mapped[None]], [np.zeros((0, 3))])
+    return decode_head(outputs[0], receiver.info.feature_grid, 0.1)
+
+
+def validate(aligner: FeatureAligner, receiver: CollaborativeModel, sender_frames: Sequence[CachedFrame],
+             ego_frames: Sequence[CachedFrame], zoo_dir: str | None = None) -> dict[str, Any]:
+    """Local-decoding AP of the aligned sender, the naively adapted sender, the sender's own detector
+    and an H_P (the receiver's encoder on the same agents' ``d0``-of-the-receiver scans), and the
+    aligned / H_P ratio at each IoU (HEAL's point: after alignment the kind speaks the ego's language)."""
+    from hydra_env.perception.adapt import adapt_to
+
+    aligner.eval()
+    receiver.eval()
+    sender = aligner.source
+    sender_det = zoo.load(sender.name, zoo_dir)
+    out = {
+        "aligned": evaluate_local_decoding(receiver, sender_frames, lambda f: _fused_alone(receiver, aligner(f))),
+        "naive_adapt": evaluate_local_decoding(
+            receiver, sender_frames, lambda f: _fused_alone(receiver, adapt_to(f, sender, receiver.info))),
+        "sender_detector": evaluate_local_decoding(receiver, sender_frames, lambda f: sender_det.decode(f, 0.1)),
+        "h_p": evaluate_local_decoding(receiver, ego_frames, lambda f: _fused_alone(receiver, f)),
+    }
+    out["aligned_over_h_p"] = {iou: round(out["aligned"]["ap"][iou]["total"] / max(out["h_p"]["ap"][iou]["total"], 1e-9), 4)
+                               for iou in out["aligned"]["ap"]}
+    return out
+
+
+def _sender_domain(cfg: AlignerTrainConfig, zoo_dir: str | None) -> str:
+    return cfg.domain if cfg.domain is not None else zoo.card(cfg.sender, zoo_dir).info.domain
+
+
+def train_aligner(cfg: AlignerTrainConfig, progress: bool = True,
+                  zoo_dir: str | None = None) -> tuple[FeatureAligner, dict[str, Any], Path]:
+    """Train ``cfg``'s aligner (sender encoder, receiver fusion net and head all frozen); returns
+    the aligner, its training and validation figures, and the run folder."""
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng([cfg.seed, 95])
+    receiver = zoo.load_collaborative(cfg.receiver, zoo_dir)
+    receiver.requires_grad_(False)
+    sender = zoo.load(cfg.sender, zoo_dir)
+    domain = _sender_domain(cfg, zoo_dir)
+    ego_domain = receiver.info.domain
+    aligner = FeatureAligner(sender.info, receiver.info, cfg.hidden, cfg.blocks)
+    run = Path(cfg.out_dir) / cfg.name
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    domains = tuple(dict.fromkeys((domain, ego_domain)))
+    frames = cache_kinds(DatasetConfig(seed=TRAIN_DATA_SEED, num_sequences=cfg.train_sequences, num_frames=30,
+                                       domains=(domain,)), {"sender": (sender, domain)}, cfg.frame_stride,
+                         progress=progress)["sender"]
+    val = cache_kinds(DatasetConfig(seed=VAL_DATA_SEED, num_sequences=cfg.val_sequences, num_frames=30, domains=domains),
+                      {"sender": (sender, domain), "ego": (receiver.detector, ego_domain)}, 3, progress=progress)
+    pairs = [(i, a) for i, fr in enumerate(frames) for a in range(fr.num_agents)]
+    params = list(aligner.parameters())
+    optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=1e-2)
+    sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.05)
+    receiver.eval()  # frozen: BN keeps its statistics
+
+    def step_loss() -> dict[str, torch.Tensor]:
+        aligner.train()
+        batch = [FusionGroup(*pairs[j], ()) for j in rng.choice(len(pairs), size=cfg.batch_size, replace=False)]
+        return aligner_loss(aligner, receiver, frames, batch)
+
+    settings = LoopSettings(cfg.steps, cfg.log_every, cfg.checkpoint_every, cfg.max_minutes, cfg.name, progress)
+    step, seconds = optimise(run, aligner, optim, sched, params, rng, settings, step_loss)
+    metrics: dict[str, Any] = {"steps": cfg.steps, "steps_done": step, "train_minutes": round(seconds / 60, 1),
+                               "train_maps": len(pairs), "domain": domain}
+    if step >= cfg.steps:
+        metrics["validation"] = validate(aligner, receiver, val["sender"], val["ego"], zoo_dir)
+    return aligner.eval(), metrics, run
