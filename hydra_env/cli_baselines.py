@@ -19,6 +19,8 @@ __all__ = ["add_commands"]
 
 _HEAL_KINDS = ("pp-d0-s7", "pp-d1-s1", "pp-d2-s2", "second-d0-s3", "voxelnet-d0-s4")
 _E2E_KINDS = _HEAL_KINDS
+_HEAL_OPTIONS: dict[str, dict[str, int]] = {}
+"""Per-kind aligner settings of the shipped HEAL aligners where they differ from the defaults."""
 
 
 def _print_validation(name: str, validation: dict[str, Any]) -> None:
@@ -33,14 +35,15 @@ def _cmd_train_aligner(args: argparse.Namespace) -> int:
     from hydra_env.perception.training.train_aligner import AlignerTrainConfig, train_aligner
 
     cfg = AlignerTrainConfig(sender=args.sender, receiver=args.receiver, steps=args.steps,
-                             train_sequences=args.train_sequences or ALIGNER_TRAIN_SEQUENCES, seed=args.seed, max_minutes=args.max_minutes,
+                             train_sequences=args.train_sequences or ALIGNER_TRAIN_SEQUENCES, seed=args.seed,
+                             hidden=args.hidden, blocks=args.blocks, max_minutes=args.max_minutes,
                              out_dir=str(args.out_dir))
     aligner, metrics, run = train_aligner(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
     if metrics["steps_done"] < cfg.steps:
         print(f"stopped after {metrics['steps_done']} of {cfg.steps} steps (--max-minutes); rerun to resume from {run}")
         return 0
     command = (f"hydra-env train-aligner {cfg.sender} --receiver {cfg.receiver} --steps {cfg.steps} "
-               f"--train-sequences {cfg.train_sequences} --seed {cfg.seed}")
+               f"--train-sequences {cfg.train_sequences} --hidden {cfg.hidden} --blocks {cfg.blocks} --seed {cfg.seed}")
     validation = metrics.pop("validation")
     card = save_aligner(aligner, cfg.name, "heal", command, metrics, validation, root=args.zoo_dir)
     _print_validation(cfg.name, validation)
@@ -71,7 +74,9 @@ def _cmd_train_e2e(args: argparse.Namespace) -> int:
 
 def _cmd_train_baselines(args: argparse.Namespace) -> int:
     for sender in args.heal_kinds:
-        ns = argparse.Namespace(**{**vars(args), "sender": sender, "receiver": "pp-d0-s0", "steps": args.aligner_steps})
+        options = _HEAL_OPTIONS.get(sender, {})
+        ns = argparse.Namespace(**{**vars(args), "sender": sender, "receiver": "pp-d0-s0", "steps": args.aligner_steps,
+                                   "hidden": options.get("hidden", 64), "blocks": options.get("blocks", 1), **options})
         _cmd_train_aligner(ns)
     if not args.no_e2e:
         ns = argparse.Namespace(**{**vars(args), "base": "pp-d0-s0", "kinds": list(_E2E_KINDS),
@@ -95,6 +100,7 @@ def add_commands(sub: argparse._SubParsersAction, command: Callable[..., argpars
                  positive_int: Callable[[str], int]) -> None:
     """Add the three commands to ``sub`` (``command`` makes a subparser with the CLI's formatter)."""
     from hydra_env.perception.training.config import ALIGNER_STEPS, E2E_STEPS
+    from hydra_env.perception.types import ALIGNER_OPTIONS
     al = command(sub, "train-aligner", help="HEAL baseline: train one kind's aligner to the ego's frozen fusion net",
                  description="HEAL's backward alignment: the ego's fusion net and fused head stay frozen; SENDER's "
                              "encoder stays as shipped and a small aligner behind it is trained, each agent alone, "
@@ -102,6 +108,8 @@ def add_commands(sub: argparse._SubParsersAction, command: Callable[..., argpars
     al.add_argument("sender", help="zoo model of the kind to align (e.g. second-d0-s3)")
     al.add_argument("--receiver", default="pp-d0-s0", help="the ego's collaborative zoo model (frozen)")
     al.add_argument("--steps", type=positive_int, default=ALIGNER_STEPS, help="optimizer steps")
+    al.add_argument("--hidden", type=positive_int, default=ALIGNER_OPTIONS["hidden"], help="the aligner's width")
+    al.add_argument("--blocks", type=int, default=ALIGNER_OPTIONS["blocks"], help="its separable residual blocks")
     _common(al, positive_int)
     al.set_defaults(func=_cmd_train_aligner)
 

@@ -25,13 +25,9 @@ from torch import nn
 
 from hydra_env.perception.adapt import resample_grid
 from hydra_env.perception.fusion import Conv1x1, SeparableBlock
-from hydra_env.perception.types import ModelInfo
+from hydra_env.perception.types import ALIGNER_OPTIONS, ModelInfo
 
 __all__ = ["ALIGNER_OPTIONS", "FeatureAligner"]
-
-ALIGNER_OPTIONS: dict[str, int] = {"hidden": 64, "blocks": 1}
-"""Default width and depth of an aligner (13 k parameters for a 128-channel sender; a second block
-cost 25 % more per training step on 2 threads)."""
 
 
 class FeatureAligner(nn.Module):

@@ -9,10 +9,14 @@ import numpy as np
 
 from hydra_env.perception.grid import BEVGrid
 
-__all__ = ["ARCHITECTURES", "Detections", "ModelInfo"]
+__all__ = ["ALIGNER_OPTIONS", "ARCHITECTURES", "Detections", "ModelInfo"]
 
 ARCHITECTURES: tuple[str, ...] = ("pointpillars", "second", "voxelnet")
 """Backbone families (the paper's P, S, V)."""
+
+ALIGNER_OPTIONS: dict[str, int] = {"hidden": 64, "blocks": 1}
+"""Default width and depth of a feature aligner (:mod:`hydra_env.perception.aligner`; 13 k parameters
+for a 128-channel sender; a second block cost 25 % more per training step on 2 threads)."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,50 @@
+"""The bench's side of the trained baselines: training-cost rows from the cards, per-policy domain
+scores and INTERMEDIATE shares by kind."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hydra_env.bench.costs import training_costs
+from hydra_env.bench.jobs import EpisodeResult, Job, StepRecord
+from hydra_env.bench.report import domain_score_table, intermediate_shares
+from hydra_env.perception.aligner_zoo import aligner_card
+
+
+def _step(scores: dict[str, float], routes: dict[str, str], kinds: dict[str, str]) -> StepRecord:
+    empty = (np.zeros((0, 7), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int8))
+    return StepRecord(empty, (empty[0], empty[2]), 1.0, len(routes), routes, kinds, scores, {}, 0.0)
+
+
+def test_domain_scores_and_shares_are_kept_apart_per_policy():
+    job = Job("arch", 0.0, 0, 2, ())
+    kinds = {"cav_000": "H_P", "cav_001": "X_S"}
+    hydra = EpisodeResult(job, "hydra", [_step({"cav_000": 0.3, "cav_001": 0.0}, {"cav_000": "INTERMEDIATE",
+                                                                                  "cav_001": "LATE"}, kinds),
+                                         _step({"cav_000": 0.5, "cav_001": 0.02}, {"cav_000": "INTERMEDIATE",
+                                                                                   "cav_001": "LATE"}, kinds)])
+    heal = EpisodeResult(job, "hydra_heal", [_step({"cav_000": 0.3, "cav_001": 0.3}, {"cav_000": "INTERMEDIATE",
+                                                                                      "cav_001": "INTERMEDIATE"}, kinds),
+                                             _step({"cav_000": 0.5, "cav_001": 0.1}, {"cav_000": "INTERMEDIATE",
+                                                                                      "cav_001": "LATE"}, kinds)])
+    late = EpisodeResult(job, "late", [_step({}, {"cav_000": "LATE", "cav_001": "LATE"}, kinds)])
+    table = domain_score_table([hydra, heal, late])
+    assert table[(0.0, "hydra", "X_S")] == {"mean": 0.01, "max": 0.02, "min": 0.0, "n": 2}
+    assert table[(0.0, "hydra_heal", "X_S")]["mean"] == 0.2 and (0.0, "late", "X_S") not in table
+    shares = intermediate_shares([hydra, heal, late])
+    assert shares == {("hydra", "H_P"): 1.0, ("hydra", "X_S"): 0.0, ("hydra_heal", "H_P"): 1.0,
+                      ("hydra_heal", "X_S"): 0.5}
+
+
+def test_training_costs_come_from_the_shipped_cards():
+    assert training_costs(["late", "hydra"]) == []
+    rows = training_costs(["late", "heal", "e2e", "hydra"])
+    heal = [r for r in rows if r.method == "heal"]
+    assert len(heal) == 5 and {r.kind for r in heal} == {"pp-d0-s7", "pp-d1-s1", "pp-d2-s2", "second-d0-s3",
+                                                          "voxelnet-d0-s4"}
+    second = next(r for r in heal if r.kind == "second-d0-s3")
+    card = aligner_card("heal-second-d0-s3")
+    assert (second.steps, second.minutes) == (card.training["steps"], card.training["train_minutes"]) and second.minutes > 0
+    (e2e,) = [r for r in rows if r.method == "e2e"]
+    assert e2e.kind == "*" and e2e.steps > 0 and e2e.minutes > 0
+    assert rows[-1].method == "hydra, late" and rows[-1].minutes == 0.0
