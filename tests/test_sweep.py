@@ -13,7 +13,7 @@ MAIN = ("no_fusion", "late", "intermediate", "metadata", "coalign", "hydra_coali
 THRESHOLD = (tuple(f"hydra(tau={t}, alignment=0)" for t in (0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5))
              + tuple(f"hydra(sigma={s}, alignment=0)" for s in (0.02, 0.05, 0.2, 0.5)))
 OLD_EXPERIMENTS = {  # the definitions experiments.py held in code before they became sweep files
-    "main": (("arch", "latent"), MAIN + ("heal", "e2e"), (0.0, 0.4), 5, 1, 20),
+    "main": (("arch", "latent"), MAIN + ("heal", "hydra_heal", "e2e"), (0.0, 0.4), 5, 1, 20),
     "noise": (("latent",), ("no_fusion", "late", "intermediate", "coalign", "hydra"), (0.0, 0.2, 0.4, 0.6), 5, 1, 20),
     "ablation": (("arch",), ("late", "late_agpgo", "intermediate", "intermediate_agpgo", "hydra_noalign", "hydra"),
                  (0.4,), 5, 1, 20),
