@@ -29,6 +29,14 @@ def _print_validation(name: str, validation: dict[str, Any]) -> None:
         print(f"{name} {label:<16}" + "  ".join(f"AP@{iou}={table['ap'][iou]['total']:.3f}" for iou in ("0.5", "0.7")))
 
 
+def _stopped_early(metrics: dict[str, Any], steps: int, run: Path) -> bool:
+    """Whether a run stopped at ``--max-minutes`` before ``steps`` (then it says how to resume)."""
+    if metrics["steps_done"] >= steps:
+        return False
+    print(f"stopped after {metrics['steps_done']} of {steps} steps (--max-minutes); rerun to resume from {run}")
+    return True
+
+
 def _cmd_train_aligner(args: argparse.Namespace) -> int:
     from hydra_env.perception.aligner_zoo import save_aligner
     from hydra_env.perception.training.config import ALIGNER_TRAIN_SEQUENCES
@@ -39,8 +47,7 @@ def _cmd_train_aligner(args: argparse.Namespace) -> int:
                              hidden=args.hidden, blocks=args.blocks, max_minutes=args.max_minutes,
                              out_dir=str(args.out_dir))
     aligner, metrics, run = train_aligner(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
-    if metrics["steps_done"] < cfg.steps:
-        print(f"stopped after {metrics['steps_done']} of {cfg.steps} steps (--max-minutes); rerun to resume from {run}")
+    if _stopped_early(metrics, cfg.steps, run):
         return 0
     command = (f"hydra-env train-aligner {cfg.sender} --receiver {cfg.receiver} --steps {cfg.steps} "
                f"--train-sequences {cfg.train_sequences} --hidden {cfg.hidden} --blocks {cfg.blocks} --seed {cfg.seed}")
@@ -57,11 +64,10 @@ def _cmd_train_e2e(args: argparse.Namespace) -> int:
     from hydra_env.perception.training.train_e2e import E2ETrainConfig, save_e2e, train_e2e
 
     cfg = E2ETrainConfig(base=args.base, kinds=tuple(args.kinds), name=args.name, steps=args.steps,
-                         train_sequences=args.train_sequences or E2E_TRAIN_SEQUENCES, seed=args.seed, max_minutes=args.max_minutes,
-                         out_dir=str(args.out_dir))
+                         train_sequences=args.train_sequences or E2E_TRAIN_SEQUENCES, seed=args.seed,
+                         max_minutes=args.max_minutes, out_dir=str(args.out_dir))
     model, metrics, run = train_e2e(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
-    if metrics["steps_done"] < cfg.steps:
-        print(f"stopped after {metrics['steps_done']} of {cfg.steps} steps (--max-minutes); rerun to resume from {run}")
+    if _stopped_early(metrics, cfg.steps, run):
         return 0
     command = (f"hydra-env train-e2e --base {cfg.base} --kinds {' '.join(cfg.kinds)} --name {cfg.name} "
                f"--steps {cfg.steps} --train-sequences {cfg.train_sequences} --seed {cfg.seed}")

@@ -48,3 +48,20 @@ def test_training_costs_come_from_the_shipped_cards():
     (e2e,) = [r for r in rows if r.method == "e2e"]
     assert e2e.kind == "*" and e2e.steps > 0 and e2e.minutes > 0
     assert rows[-1].method == "hydra, late" and rows[-1].minutes == 0.0
+
+
+def test_a_job_plays_each_trained_baseline_in_an_env_of_its_own():
+    """``heal`` / ``hydra_heal`` run with the HEAL aligners, ``hydra`` without: on the same frame the
+    aligned X_S scores in the H_P range and HyDRA fuses it, while plain HyDRA scores it near 0."""
+    from hydra_env.bench.jobs import run_job
+    from hydra_env.bench.policies import parse_policy
+
+    job = Job("arch", 0.0, 0, 1, tuple(parse_policy(p) for p in ("hydra", "heal", "hydra_heal")), world=7001)
+    hydra, heal, hydra_heal = run_job(job)
+    kinds = hydra.steps[0].kinds
+    x_s = next(a for a, k in kinds.items() if k == "X_S")
+    h_p = next(a for a, k in kinds.items() if k == "H_P")
+    assert set(heal.steps[0].routes.values()) == {"INTERMEDIATE"}
+    assert hydra.steps[0].domain_scores[x_s] < 0.05 and hydra.steps[0].routes[x_s] == "LATE"
+    assert hydra_heal.steps[0].domain_scores[x_s] > 0.2 and hydra_heal.steps[0].routes[x_s] == "INTERMEDIATE"
+    assert hydra_heal.steps[0].domain_scores[h_p] == hydra.steps[0].domain_scores[h_p]  # H_P maps are not aligned
