@@ -20,7 +20,7 @@ OLD_EXPERIMENTS = {  # the definitions experiments.py held in code before they b
     "scalability": (("scalability",), ("late", "hydra"), (0.0,), 5, 1, 15),
     "threshold": (("latent", "arch"), THRESHOLD, (0.0,), 5, 1, 15),
     "churn": (("churn",), MAIN, (0.0, 0.4), 5, 1, 30),
-    "fusion": (("homogeneous",), ("no_fusion", "late", "intermediate"), (0.0, 0.4), 5, 1, 20),
+    "fusion": (("homogeneous",), ("no_fusion", "late", "intermediate"), (0.0, 0.4), 5, 3, 20),
     "router": (("latent", "arch", "churn", "heldout"), ("no_fusion", "late", "intermediate", "coalign", "hydra",
                                                        "learned"), (0.0, 0.4), 5, 1, 20),
 }
