@@ -19,8 +19,11 @@ __all__ = ["add_commands"]
 
 _HEAL_KINDS = ("pp-d0-s7", "pp-d1-s1", "pp-d2-s2", "second-d0-s3", "voxelnet-d0-s4")
 _E2E_KINDS = _HEAL_KINDS
-_HEAL_OPTIONS: dict[str, dict[str, int]] = {}
-"""Per-kind aligner settings of the shipped HEAL aligners where they differ from the defaults."""
+_HEAL_OPTIONS: dict[str, dict[str, int]] = {
+    "voxelnet-d0-s4": {"hidden": 96, "blocks": 2, "steps": 2400, "train_sequences": 14},
+}
+"""Per-kind settings of the shipped HEAL aligners where they differ from the defaults (VoxelNet's
+default-size aligner reached 0.71 of an H_P's local decoding, this one 0.79; docs/benchmarks.md)."""
 
 
 def _print_validation(name: str, validation: dict[str, Any]) -> None:
