@@ -146,10 +146,14 @@ def _heap_garbage(mb: int) -> None:
 
 
 def test_heap_trimmer_returns_free_heap_pages_once_growth_passes_the_slack() -> None:
-    from hydra_env.runtime import HeapTrimmer, rss_bytes, tune_allocator
+    import gc
+
+    from hydra_env.runtime import HeapTrimmer, rss_bytes, trim_heap, tune_allocator
 
     if not tune_allocator() or rss_bytes() is None:
         pytest.skip("needs the tuned glibc allocator and /proc")
+    gc.collect()
+    trim_heap()  # free pages earlier tests left in the heap would absorb the garbage below without growing RSS
     trimmer = HeapTrimmer(slack=32 * MB)
     assert not trimmer.check() and trimmer.trims == 0  # the first call sets the floor
     _heap_garbage(128)  # freed but kept by the heap (trim threshold 512 MB)
