@@ -254,15 +254,15 @@ ORACLE = {"H_P": 2, "X_P": 1}
 
 def test_ag_pgo_and_smoothing_raise_ap_under_pose_noise() -> None:
     """Latent preset, sigma 0.4 (iid), H_P INTERMEDIATE and X_P LATE: AG-PGO raises total AP@0.7 over
-    no alignment, and with smoothing on top it still does; CoAlign is measured beside them. (Since
+    no alignment, and with smoothing on top it still does (CoAlign's own tests are in
+    tests/test_alignment.py; it is no longer played here, where it was only printed). (Since
     AG-PGO also corrects the INTERMEDIATE agent, smoothing no longer adds to it on this episode:
     0.417 vs 0.426; the filter treats each frame's iid report as evidence, see docs/results.md.)"""
     frames = 20
     none = episode_ap(ORACLE, 0.7, frames, noise=0.4, ego_action=(0, 0))
     agpgo = episode_ap(ORACLE, 0.7, frames, noise=0.4, ego_action=(2, 0))
     smoothed = episode_ap(ORACLE, 0.7, frames, noise=0.4, ego_action=(2, 1))
-    coalign = episode_ap(ORACLE, 0.7, frames, noise=0.4, ego_action=(1, 0))
-    print(f"AP@0.7 none {none:.4f}  coalign {coalign:.4f}  ag_pgo {agpgo:.4f}  ag_pgo+smoothing {smoothed:.4f}")
+    print(f"AP@0.7 none {none:.4f}  ag_pgo {agpgo:.4f}  ag_pgo+smoothing {smoothed:.4f}")
     assert agpgo > none + 0.005, (none, agpgo)
     assert smoothed > none + 0.005, (none, smoothed)
 

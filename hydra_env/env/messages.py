@@ -139,7 +139,8 @@ class MessageCache:
 
     @torch.no_grad()
     def local_decoding(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> Detections:
-        """B_pred: the ego's collaborative path on that message's map alone (through ``adapt``)."""
+        """B_pred: the ego's collaborative path on that message's map alone (through its model's
+        aligner if one is loaded, else through ``adapt``)."""
         def compute() -> Detections:
             if model in self.aligners:
                 mapped = self.adapted(sequence, index, agent_index, model, domain)
