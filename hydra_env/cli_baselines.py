@@ -15,9 +15,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from hydra_env.bench.policies import HEAL_ALIGNERS  # torch-free: --help stays instant
+
 __all__ = ["add_commands"]
 
-_HEAL_KINDS = ("pp-d0-s7", "pp-d1-s1", "pp-d2-s2", "second-d0-s3", "voxelnet-d0-s4")
+_HEAL_KINDS = tuple(a.removeprefix("heal-") for a in HEAL_ALIGNERS)
 _E2E_KINDS = _HEAL_KINDS
 _HEAL_OPTIONS: dict[str, dict[str, int]] = {
     "voxelnet-d0-s4": {"hidden": 96, "blocks": 2, "steps": 2400, "train_sequences": 14},

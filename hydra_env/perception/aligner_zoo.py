@@ -114,9 +114,9 @@ def load_aligner(name: str, root: str | os.PathLike[str] | None = None) -> tuple
     weights against the card's digests, and the weights against the card's model."""
     weights_path, card_path = _paths(name, root)
     card = aligner_card(name, root)
-    for role in ("sender", "receiver"):
-        model = getattr(card, role)
-        digest = _model_digest(model, root)
+    models = {role: zoo.card(getattr(card, role), root) for role in ("sender", "receiver")}
+    for role, meta in models.items():
+        model, digest = meta.info.name, meta.weights_sha256
         if digest != getattr(card, f"{role}_weights_sha256"):
             raise zoo.ZooError(f"aligner {name!r} was trained for {role} {model!r} with weights sha256 "
                                f"{getattr(card, f'{role}_weights_sha256')[:12]}..., but the zoo's {model!r} has "
@@ -128,7 +128,7 @@ def load_aligner(name: str, root: str | os.PathLike[str] | None = None) -> tuple
                            f"{card.weights_sha256[:12]}...): {weights_path}")
     try:
         state = load_safetensors(data)
-        aligner = FeatureAligner(zoo.card(card.sender, root).info, zoo.card(card.receiver, root).info, **card.options)
+        aligner = FeatureAligner(models["sender"].info, models["receiver"].info, **card.options)
     except zoo.ZooError:
         raise
     except Exception as exc:  # safetensors header errors, bad options

@@ -31,8 +31,9 @@ from hydra_env.metrics import DetectionAccumulator
 from hydra_env.perception import zoo
 from hydra_env.perception.aligner import ALIGNER_OPTIONS, FeatureAligner
 from hydra_env.perception.collaborative import CollaborativeModel
+from hydra_env.perception.detector import Detector
 from hydra_env.perception.fusion import foreground_loss
-from hydra_env.perception.head import build_targets, collate_targets, decode_head, head_loss
+from hydra_env.perception.head import build_targets, collate_targets, head_loss
 from hydra_env.perception.training.config import ALIGNER_STEPS, ALIGNER_TRAIN_SEQUENCES, TRAIN_DATA_SEED, VAL_DATA_SEED
 from hydra_env.perception.training.fusion_data import CachedFrame, FusionGroup, cache_kinds, group_truth, member_boxes
 from hydra_env.perception.training.loop import LoopSettings, optimise
@@ -124,14 +125,8 @@ def evaluate_local_decoding(receiver: CollaborativeModel, frames: Sequence[Cache
     return acc.table().as_dict()
 
 
-def _fused_alone(receiver: CollaborativeModel, mapped: torch.Tensor) -> Detections:
-    """The receiver's collaborative path on one ego-shaped map alone."""
-    outputs, _ = receiver.fused_outputs([mapped[None]], [np.zeros((0, 3))])
-    return decode_head(outputs[0], receiver.info.feature_grid, 0.1)
-
-
-def validate(aligner: FeatureAligner, receiver: CollaborativeModel, sender_frames: Sequence[CachedFrame],
-             ego_frames: Sequence[CachedFrame], zoo_dir: str | None = None) -> dict[str, Any]:
+def validate(aligner: FeatureAligner, receiver: CollaborativeModel, sender_det: Detector,
+             sender_frames: Sequence[CachedFrame], ego_frames: Sequence[CachedFrame]) -> dict[str, Any]:
     """Local-decoding AP of the aligned sender, the naively adapted sender, the sender's own detector
     and an H_P (the receiver's encoder on the same agents' ``d0``-of-the-receiver scans), and the
     aligned / H_P ratio at each IoU (HEAL's point: after alignment the kind speaks the ego's language)."""
@@ -140,13 +135,12 @@ def validate(aligner: FeatureAligner, receiver: CollaborativeModel, sender_frame
     aligner.eval()
     receiver.eval()
     sender = aligner.source
-    sender_det = zoo.load(sender.name, zoo_dir)
     out = {
-        "aligned": evaluate_local_decoding(receiver, sender_frames, lambda f: _fused_alone(receiver, aligner(f))),
+        "aligned": evaluate_local_decoding(receiver, sender_frames, lambda f: receiver.decode_alone(aligner(f))),
         "naive_adapt": evaluate_local_decoding(
-            receiver, sender_frames, lambda f: _fused_alone(receiver, adapt_to(f, sender, receiver.info))),
+            receiver, sender_frames, lambda f: receiver.decode_alone(adapt_to(f, sender, receiver.info))),
         "sender_detector": evaluate_local_decoding(receiver, sender_frames, lambda f: sender_det.decode(f, 0.1)),
-        "h_p": evaluate_local_decoding(receiver, ego_frames, lambda f: _fused_alone(receiver, f)),
+        "h_p": evaluate_local_decoding(receiver, ego_frames, lambda f: receiver.decode_alone(f)),
     }
     out["aligned_over_h_p"] = {iou: round(out["aligned"]["ap"][iou]["total"] / max(out["h_p"]["ap"][iou]["total"], 1e-9), 4)
                                for iou in out["aligned"]["ap"]}
@@ -194,5 +188,5 @@ def train_aligner(cfg: AlignerTrainConfig, progress: bool = True,
     metrics: dict[str, Any] = {"steps": cfg.steps, "steps_done": step, "train_minutes": round(seconds / 60, 1),
                                "train_maps": len(pairs), "domain": domain}
     if step >= cfg.steps:
-        metrics["validation"] = validate(aligner, receiver, val["sender"], val["ego"], zoo_dir)
+        metrics["validation"] = validate(aligner, receiver, sender, val["sender"], val["ego"])
     return aligner.eval(), metrics, run

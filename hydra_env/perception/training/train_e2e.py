@@ -194,7 +194,6 @@ def evaluate_mixed(model: E2EModel, frames: Mapping[str, Sequence[CachedFrame]],
     half = min(grid.x_max, grid.y_max)
     names = ("e2e", "late") + (("naive",) if naive is not None else ())
     accs = {n: DetectionAccumulator() for n in names}
-    detectors = {k: zoo.load(k) for k in model.kinds}
     for g in groups:
         fr = _mixed_frame(frames, base, g)
         fi = g.group.frame
@@ -205,7 +204,7 @@ def evaluate_mixed(model: E2EModel, frames: Mapping[str, Sequence[CachedFrame]],
         single = frames[base][fi].detections[g.group.ego]
         out["late"] = late_fusion(single, list(zip(own, poses)), late_score_threshold, nms_iou, "nms")
         if naive is not None:
-            raw = [adapt_to(frames[k][fi].maps[a].float(), detectors[k].info, naive.info) if k
+            raw = [adapt_to(frames[k][fi].maps[a].float(), model.aligner(k).source, naive.info) if k
                    else frames[base][fi].maps[a].float() for a, k in zip(g.group.collaborators, g.kinds)]
             out["naive"] = naive.fuse(maps[0], raw, poses)
         gt = group_truth(fr, g.group, grid)
