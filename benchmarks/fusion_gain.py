@@ -10,7 +10,10 @@ CAV ego with exactly k = 1, 2, 3 H_P neighbours within 70 m are scored, clean po
 :func:`hydra_env.perception.training.train_fusion.evaluate_groups`: ``late`` (the env's LATE route),
 ``intermediate`` (the fused head alone, the paper's stage 1) and ``hybrid`` (the env's default stage
 1: fused boxes plus the members' own pedestrian boxes merged by ``--box-merge``,
-``EnvConfig.stage1_box_classes`` and ``stage1_box_merge``). Printed:
+``EnvConfig.stage1_box_classes`` and ``stage1_box_merge``). ``k=0`` is every CAV ego of every cached
+frame alone: its detector (``single``) against the fused path on its map alone (``alone``) and that
+path with its own pedestrian boxes merged in (``hybrid``), issue 12's "ego alone through the fused
+path" criterion. Printed:
 AP at 0.3 / 0.5 / 0.7 and per class at 0.5 / 0.7 for each path, per world and k, then per k the mean
 over worlds of each path minus ``late`` with its standard error and the worst world.
 """
@@ -28,10 +31,11 @@ import torch
 from hydra_env import CLASS_NAMES
 from hydra_env.data.synthetic import DatasetConfig
 from hydra_env.perception import zoo
-from hydra_env.perception.training.fusion_data import cache_frames, draw_groups
+from hydra_env.perception.training.fusion_data import FusionGroup, cache_frames, draw_groups
 from hydra_env.perception.training.train_fusion import evaluate_groups
 
 PATHS = ("late", "intermediate", "hybrid")
+ALONE_PATHS = ("single", "alone", "hybrid")
 IOUS = (0.3, 0.5, 0.7)
 
 
@@ -40,15 +44,21 @@ def measure(world: int, sequences: int, groups: int, merge: str, box_merge: str,
     """Per k: per path, total AP at each IoU and per-class AP at 0.5 and 0.7."""
     frames = cache_frames(DatasetConfig(seed=world, num_sequences=sequences, num_frames=30, domains=("d0",)),
                           model.detector, "d0", 3, progress=False)
-    out: dict[str, dict] = {}
+    pedestrian = (CLASS_NAMES.index("pedestrian"),)
+
+    def summary(tables: dict, paths: tuple[str, ...]) -> dict:
+        return {p: {"total": {str(t): tables[p].get(t) for t in IOUS},
+                    **{c: {str(t): tables[p].get(t, c) for t in (0.5, 0.7)} for c in CLASS_NAMES}} for p in paths}
+
+    alone = [FusionGroup(fi, e, ()) for fi, fr in enumerate(frames) for e in range(fr.num_agents)
+             if fr.agent_types[e] == "cav"]
+    out: dict[str, dict] = {"k=0": summary(evaluate_groups(model, frames, alone, box_classes=pedestrian,
+                                                           box_merge=box_merge), ALONE_PATHS)}
     for k in (1, 2, 3):
         drawn = draw_groups(frames, np.random.default_rng([world, k]), groups, exactly=k, alone_fraction=0.0,
                             cav_ego=True)
-        tables = evaluate_groups(model, frames, drawn, box_classes=(CLASS_NAMES.index("pedestrian"),), merge=merge,
-                                 box_merge=box_merge)
-        out[f"k={k}"] = {p: {"total": {str(t): tables[p].get(t) for t in IOUS},
-                             **{c: {str(t): tables[p].get(t, c) for t in (0.5, 0.7)} for c in CLASS_NAMES}}
-                         for p in PATHS}
+        out[f"k={k}"] = summary(evaluate_groups(model, frames, drawn, box_classes=pedestrian, merge=merge,
+                                                box_merge=box_merge), PATHS)
     return out
 
 
@@ -79,12 +89,14 @@ def main(argv: list[str] | None = None) -> int:
                 cells = [_fmt(v["total"][str(t)]) for t in IOUS] + [_fmt(v[c][str(t)]) for c in CLASS_NAMES
                                                                      for t in (0.5, 0.7)]
                 print(f"{k} {p:12s} " + " ".join(cells))
-    print("\nmean over worlds of (path - late), +- standard error, [worst world]:")
-    for k in ("k=1", "k=2", "k=3"):
-        for p in PATHS[1:]:
+    print("\nmean over worlds of (path - reference: single for k=0, late otherwise), +- standard error, "
+          "[worst world]:")
+    for k in ("k=0", "k=1", "k=2", "k=3"):
+        paths = ALONE_PATHS if k == "k=0" else PATHS
+        for p in paths[1:]:
             cells = []
             for t in IOUS:
-                d = np.array([results[w][k][p]["total"][str(t)] - results[w][k]["late"]["total"][str(t)]
+                d = np.array([results[w][k][p]["total"][str(t)] - results[w][k][paths[0]]["total"][str(t)]
                               for w in results])
                 se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
                 cells.append(f"AP@{t}: {d.mean():+.3f} +- {se:.3f} [{d.min():+.3f}]")
