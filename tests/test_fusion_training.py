@@ -211,3 +211,18 @@ def test_shipped_fusion_beats_late_fusion_of_the_same_homogeneous_agents(shipped
     assert noisy["intermediate"][0] > noisy["late"][0] + 0.05 and noisy["intermediate"][1] > noisy["late"][1], noisy
     for iou in (0, 1):
         assert min(clean["intermediate"][iou], clean["late"][iou]) > clean["single"][iou] + 0.05, clean
+
+
+def test_shipped_stage1_alone_is_no_worse_than_the_egos_detector(shipped, heldout_frames):
+    """Issue 12: the ego alone through the env's stage 1 (the fused head on its map alone plus its own
+    pedestrian boxes by WBF) is no more than 0.01 AP below its single-agent detector at 0.3, 0.5 and
+    0.7, on every CAV ego of the tiny held-out world."""
+    from hydra_env import CLASS_NAMES
+
+    groups = [FusionGroup(fi, e, ()) for fi, fr in enumerate(heldout_frames) for e in range(fr.num_agents)
+              if fr.agent_types[e] == "cav"]
+    assert len(groups) >= 20
+    tables = evaluate_groups(shipped, heldout_frames, groups, box_classes=(CLASS_NAMES.index("pedestrian"),))
+    for iou in (0.3, 0.5, 0.7):
+        assert tables["hybrid"].get(iou) >= tables["single"].get(iou) - 0.01, (iou, tables["hybrid"].get(iou),
+                                                                              tables["single"].get(iou))
