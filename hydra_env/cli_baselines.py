@@ -49,14 +49,13 @@ def _cmd_train_aligner(args: argparse.Namespace) -> int:
 
     cfg = AlignerTrainConfig(sender=args.sender, receiver=args.receiver, steps=args.steps,
                              train_sequences=args.train_sequences or ALIGNER_TRAIN_SEQUENCES, seed=args.seed,
-                             hidden=args.hidden, blocks=args.blocks, phase=args.phase, max_minutes=args.max_minutes,
+                             hidden=args.hidden, blocks=args.blocks, max_minutes=args.max_minutes,
                              out_dir=str(args.out_dir))
     aligner, metrics, run = train_aligner(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
     if _stopped_early(metrics, cfg.steps, run):
         return 0
     command = (f"hydra-env train-aligner {cfg.sender} --receiver {cfg.receiver} --steps {cfg.steps} "
-               f"--train-sequences {cfg.train_sequences} --hidden {cfg.hidden} --blocks {cfg.blocks}"
-               f"{' --phase' if cfg.phase else ''} --seed {cfg.seed}")
+               f"--train-sequences {cfg.train_sequences} --hidden {cfg.hidden} --blocks {cfg.blocks} --seed {cfg.seed}")
     validation = metrics.pop("validation")
     card = save_aligner(aligner, cfg.name, "heal", command, metrics, validation, root=args.zoo_dir)
     _print_validation(cfg.name, validation)
@@ -88,8 +87,7 @@ def _cmd_train_baselines(args: argparse.Namespace) -> int:
     for sender in args.heal_kinds:
         options = _HEAL_OPTIONS.get(sender, {})
         ns = argparse.Namespace(**{**vars(args), "sender": sender, "receiver": "pp-d0-s0", "steps": args.aligner_steps,
-                                   "hidden": options.get("hidden", 64), "blocks": options.get("blocks", 1),
-                                   "phase": options.get("phase", False), **options})
+                                   "hidden": options.get("hidden", 64), "blocks": options.get("blocks", 1), **options})
         _cmd_train_aligner(ns)
     if not args.no_e2e:
         ns = argparse.Namespace(**{**vars(args), "base": "pp-d0-s0", "kinds": list(_E2E_KINDS),
@@ -123,8 +121,6 @@ def add_commands(sub: argparse._SubParsersAction, command: Callable[..., argpars
     al.add_argument("--steps", type=positive_int, default=ALIGNER_STEPS, help="optimizer steps")
     al.add_argument("--hidden", type=positive_int, default=ALIGNER_OPTIONS["hidden"], help="the aligner's width")
     al.add_argument("--blocks", type=int, default=ALIGNER_OPTIONS["blocks"], help="its separable residual blocks")
-    al.add_argument("--phase", action="store_true",
-                    help="give the aligner where each ego cell lies inside the sender's cell (for a coarser sender grid)")
     _common(al, positive_int)
     al.set_defaults(func=_cmd_train_aligner)
 

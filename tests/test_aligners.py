@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from hydra_env.perception import zoo
-from hydra_env.perception.aligner import FeatureAligner, sub_cell_phase
+from hydra_env.perception.aligner import FeatureAligner
 from hydra_env.perception.aligner_zoo import aligner_card, available_aligners, load_aligner, save_aligner
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.training.fusion_data import CachedFrame, FusionGroup
@@ -48,40 +48,6 @@ def test_aligner_resamples_onto_the_receiver_grid_and_stays_non_negative(tiny_zo
         al(torch.rand(64, 120, 120))
     with pytest.raises(ValueError, match="hidden must be an int >= 1"):
         FeatureAligner(src, dst, hidden=0)
-
-
-def test_sub_cell_phase_places_each_receiver_cell_inside_the_senders_cell(tiny_zoo):
-    """VoxelNet's 1.2 m cells under the ego's 0.8 m ones (both from -48 m): receiver centres at -47.6,
-    -46.8, -46.0 m lie 0.4, 1.2, 2.0 m from the edge, i.e. 1/3, 1, 5/3 sender cells: offsets from the
-    sender cell's centre -1/6, -1/2 (a boundary), +1/6, repeating every 3 cells; matching grids give 0."""
-    src, dst = _infos(tiny_zoo)
-    phase = sub_cell_phase(src.feature_grid, dst.feature_grid)
-    assert tuple(phase.shape) == (2, 120, 120)
-    expected = torch.tensor([-1 / 6, -0.5, 1 / 6] * 40)
-    assert torch.allclose(phase[0, 0], expected, atol=1e-6) and torch.allclose(phase[0, 77], expected, atol=1e-6)
-    assert torch.allclose(phase[1, :, 0], expected, atol=1e-6) and torch.allclose(phase[1, :, 91], expected, atol=1e-6)
-    assert float(sub_cell_phase(dst.feature_grid, dst.feature_grid).abs().max()) == 0.0
-
-
-def test_a_phase_aligner_reads_the_phase_and_round_trips_its_option(tiny_zoo, tmp_path):
-    root = tmp_path / "zoo"
-    shutil.copytree(tiny_zoo, root)
-    src, dst = _infos(root)
-    torch.manual_seed(2)
-    al = FeatureAligner(src, dst, hidden=8, blocks=0, phase=True).eval()
-    assert al.project.in_channels == src.feature_channels + 2 and "phase_map" not in al.state_dict()
-    with torch.no_grad():
-        y0 = al(torch.zeros(src.feature_channels, 80, 80))
-    # a zero map still varies with the phase (period 3 cells), which a plain aligner's output cannot
-    assert not torch.allclose(y0[:, 0, 0], y0[:, 0, 1]) and torch.allclose(y0[:, 0, 0], y0[:, 0, 3])
-    card = save_aligner(al, "heal-voxelnet-d0-s4", "heal", "hydra-env train-aligner voxelnet-d0-s4 --phase",
-                        {"steps": 1}, {}, root=root)
-    assert card.options == {"hidden": 8, "blocks": 0, "phase": True}
-    _, loaded = load_aligner("heal-voxelnet-d0-s4", root)
-    x = torch.rand(96, 80, 80)
-    assert loaded.phase and torch.equal(loaded(x), al(x))
-    with pytest.raises(ValueError, match="phase must be a bool"):
-        FeatureAligner(src, dst, phase=1)
 
 
 def test_aligner_card_round_trip_and_refusals(tiny_zoo, tmp_path):

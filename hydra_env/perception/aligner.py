@@ -8,12 +8,7 @@ the kind's shipped encoder stays as it is and a small :class:`FeatureAligner` is
 1. the sender's map is resampled onto the receiver's grid (bilinear, metric cell centres,
    :func:`hydra_env.perception.adapt.resample_grid`), so a VoxelNet's 1.2 m cells meet the ego's
    0.8 m ones before anything is learned;
-2. with ``phase`` (for a sender on a coarser grid), two channels of where each receiver cell's
-   centre lies inside the sender's cell (:func:`sub_cell_phase`): bilinear resampling mixes a
-   sender cell's features into several receiver cells, and the sender's box offsets are relative to
-   its own cell centre, so without them a one-cell object (a pedestrian) cannot be placed in the
-   right receiver cell;
-3. a 1x1 projection to ``hidden`` channels, ``blocks`` depthwise-separable residual blocks (the
+2. a 1x1 projection to ``hidden`` channels, ``blocks`` depthwise-separable residual blocks (the
    fusion net's own block, cheap at full resolution on a CPU), and a 1x1 output to the receiver's
    channels with a ReLU (the encoders' maps are non-negative).
 
@@ -30,44 +25,25 @@ from torch import nn
 
 from hydra_env.perception.adapt import resample_grid
 from hydra_env.perception.fusion import Conv1x1, SeparableBlock
-from hydra_env.perception.grid import BEVGrid
 from hydra_env.perception.types import ALIGNER_OPTIONS, ModelInfo
 
-__all__ = ["ALIGNER_OPTIONS", "FeatureAligner", "sub_cell_phase"]
-
-
-def sub_cell_phase(source: BEVGrid, target: BEVGrid) -> torch.Tensor:
-    """``(2, ny_t, nx_t)``: for each target cell centre, its x and y offset from the centre of the
-    source cell it lies in, in source cells (``[-0.5, 0.5)``; all 0 when the grids match)."""
-    xs = (torch.arange(target.nx, dtype=torch.float64) + 0.5) * target.cell + target.x_min
-    ys = (torch.arange(target.ny, dtype=torch.float64) + 0.5) * target.cell + target.y_min
-    fx = torch.frac((xs - source.x_min) / source.cell + 1e6) - 0.5  # + 1e6: frac of a positive number
-    fy = torch.frac((ys - source.y_min) / source.cell + 1e6) - 0.5
-    fx = torch.where(fx.abs() < 1e-9, torch.zeros_like(fx), fx)
-    fy = torch.where(fy.abs() < 1e-9, torch.zeros_like(fy), fy)
-    return torch.stack([fx[None, :].expand(target.ny, -1), fy[:, None].expand(-1, target.nx)]).float()
+__all__ = ["ALIGNER_OPTIONS", "FeatureAligner"]
 
 
 class FeatureAligner(nn.Module):
     """Sender map ``(C_s, H_s, W_s)`` (or a batch) on the sender's grid -> ``(C_t, H_t, W_t)`` on the receiver's."""
 
     def __init__(self, source: ModelInfo, target: ModelInfo, hidden: int = ALIGNER_OPTIONS["hidden"],
-                 blocks: int = ALIGNER_OPTIONS["blocks"], phase: bool = False) -> None:
+                 blocks: int = ALIGNER_OPTIONS["blocks"]) -> None:
         super().__init__()
         for name, value, low in (("hidden", hidden, 1), ("blocks", blocks, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"FeatureAligner: {name} must be an int >= {low}; got {value!r}")
-        if not isinstance(phase, bool):
-            raise ValueError(f"FeatureAligner: phase must be a bool; got {phase!r}")
         self.source = source
         self.target = target
         self.hidden = hidden
         self.num_blocks = blocks
-        self.phase = phase
-        if phase:  # derived from the grids, so not part of the weights
-            self.register_buffer("phase_map", sub_cell_phase(source.feature_grid, target.feature_grid)[None],
-                                 persistent=False)
-        self.project = Conv1x1(source.feature_channels + (2 if phase else 0), hidden)
+        self.project = Conv1x1(source.feature_channels, hidden)
         nn.init.kaiming_normal_(self.project.weight, mode="fan_in", nonlinearity="relu")
         nn.init.zeros_(self.project.bias)
         self.blocks = nn.Sequential(*(SeparableBlock(hidden) for _ in range(blocks)))
@@ -76,8 +52,8 @@ class FeatureAligner(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def options(self) -> dict[str, Any]:
-        """The constructor's width, depth and, when on, ``phase`` (what an aligner card records)."""
-        return {"hidden": self.hidden, "blocks": self.num_blocks, **({"phase": True} if self.phase else {})}
+        """The constructor's width and depth (what an aligner card records)."""
+        return {"hidden": self.hidden, "blocks": self.num_blocks}
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         single = features.ndim == 3
@@ -86,10 +62,7 @@ class FeatureAligner(nn.Module):
         if x.ndim != 4 or tuple(x.shape[1:]) != (self.source.feature_channels, grid.ny, grid.nx):
             raise ValueError(f"FeatureAligner of {self.source.name}: the map must be ({self.source.feature_channels}, "
                              f"{grid.ny}, {grid.nx}) or a batch of them; got {tuple(features.shape)}")
-        x = resample_grid(x.float(), grid, self.target.feature_grid)
-        if self.phase:
-            x = torch.cat([x, self.phase_map.expand(x.shape[0], -1, -1, -1)], dim=1)
-        x = x.contiguous()
+        x = resample_grid(x.float(), grid, self.target.feature_grid).contiguous()
         y = self.blocks(self.project(x).relu_())
         out = self.out(y).relu_()
         return out.squeeze(0) if single else out

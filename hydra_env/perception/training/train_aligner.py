@@ -62,8 +62,6 @@ class AlignerTrainConfig:
     frame_stride: int = 3
     hidden: int = ALIGNER_OPTIONS["hidden"]
     blocks: int = ALIGNER_OPTIONS["blocks"]
-    phase: bool = False
-    """Give the aligner the sub-cell phase channels (:func:`hydra_env.perception.aligner.sub_cell_phase`)."""
     seed: int = 0
     max_minutes: float | None = None
     """Stop (with a checkpoint) after this much training time; a rerun resumes."""
@@ -83,8 +81,6 @@ class AlignerTrainConfig:
                 raise ValueError(f"AlignerTrainConfig.{name} must be an int >= 1; got {v!r}")
         if not isinstance(self.blocks, int) or isinstance(self.blocks, bool) or self.blocks < 0:
             raise ValueError(f"AlignerTrainConfig.blocks must be an int >= 0; got {self.blocks!r}")
-        if not isinstance(self.phase, bool):
-            raise ValueError(f"AlignerTrainConfig.phase must be a bool; got {self.phase!r}")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0):
             raise ValueError(f"AlignerTrainConfig.lr must be a number > 0; got {self.lr!r}")
 
@@ -166,7 +162,7 @@ def train_aligner(cfg: AlignerTrainConfig, progress: bool = True,
     sender = zoo.load(cfg.sender, zoo_dir)
     domain = _sender_domain(cfg, zoo_dir)
     ego_domain = receiver.info.domain
-    aligner = FeatureAligner(sender.info, receiver.info, cfg.hidden, cfg.blocks, cfg.phase)
+    aligner = FeatureAligner(sender.info, receiver.info, cfg.hidden, cfg.blocks)
     run = Path(cfg.out_dir) / cfg.name
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
