@@ -40,7 +40,7 @@ from hydra_env.perception.training.loop import LoopSettings, optimise
 from hydra_env.perception.training.train_collaborative import foreground_target
 from hydra_env.perception.types import Detections
 
-__all__ = ["AlignerTrainConfig", "aligner_loss", "evaluate_local_decoding", "train_aligner"]
+__all__ = ["AlignerTrainConfig", "aligned_map_loss", "aligner_loss", "evaluate_local_decoding", "train_aligner"]
 
 
 @dataclass(frozen=True)
@@ -94,8 +94,15 @@ def aligner_loss(aligner: FeatureAligner, receiver: CollaborativeModel, frames: 
                  batch: Sequence[FusionGroup]) -> dict[str, torch.Tensor]:
     """Each agent alone: its aligned map through the receiver's fusion net and fused head; the head's
     loss on the agent's own ground truth + the fusion's foreground loss (HEAL's single-agent training)."""
+    return aligned_map_loss(aligner(torch.stack([frames[g.frame].maps[g.ego] for g in batch]).float()), receiver,
+                            frames, batch)
+
+
+def aligned_map_loss(aligned: torch.Tensor, receiver: CollaborativeModel, frames: Sequence[CachedFrame],
+                     batch: Sequence[FusionGroup]) -> dict[str, torch.Tensor]:
+    """:func:`aligner_loss` of maps already on the receiver's grid, ``aligned (B, C, H, W)`` of the
+    batch's agents (for instance from a sender encoder trained along, as HEAL itself does)."""
     grid = receiver.info.feature_grid
-    aligned = aligner(torch.stack([frames[g.frame].maps[g.ego] for g in batch]).float())
     outputs, logits = receiver.fused_outputs([aligned[i : i + 1] for i in range(len(batch))],
                                              [np.zeros((0, 3))] * len(batch))
     targets = [build_targets(*group_truth(frames[g.frame], g, grid), grid) for g in batch]
