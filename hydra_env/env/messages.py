@@ -186,9 +186,9 @@ class MessageCache:
         """Stage 1 with no intermediate collaborator: the ego's own detector (its message's boxes).
 
         Nothing is fused, so the ego decodes its map with the head its detector was trained with,
-        as the paper's no-fusion and late-fusion baselines do; the fused path alone measured 0.03-0.05
-        AP@0.5 below it (``docs/benchmarks.md``), and routing the ego alone through it made LATE and
-        no fusion look worse than they are."""
+        as the paper's no-fusion and late-fusion baselines do. (The fused head alone is within
+        +-0.025 AP@0.5 of it and stage 1 with its own pedestrian boxes never below it,
+        ``docs/benchmarks.md``; but the single-agent baselines must be the single agent's detector.)"""
         return self.ego_message(sequence, index, domain).detections
 
     def _fuse(self, sequence: int, index: int, domain: str, members: Sequence[Member], poses: np.ndarray) -> Detections:
