@@ -43,19 +43,25 @@ def _stopped_early(metrics: dict[str, Any], steps: int, run: Path) -> bool:
 
 
 def _cmd_train_aligner(args: argparse.Namespace) -> int:
-    from hydra_env.perception.aligner_zoo import save_aligner
+    from hydra_env.perception.aligner_zoo import aligner_card, save_aligner
     from hydra_env.perception.training.config import ALIGNER_TRAIN_SEQUENCES
     from hydra_env.perception.training.train_aligner import AlignerTrainConfig, train_aligner
 
     cfg = AlignerTrainConfig(sender=args.sender, receiver=args.receiver, steps=args.steps,
                              train_sequences=args.train_sequences or ALIGNER_TRAIN_SEQUENCES, seed=args.seed,
-                             hidden=args.hidden, blocks=args.blocks, max_minutes=args.max_minutes,
+                             hidden=args.hidden, blocks=args.blocks, lr=args.lr, train_encoder=args.train_encoder,
+                             encoder_lr=args.encoder_lr, init_from=args.init_from, max_minutes=args.max_minutes,
                              out_dir=str(args.out_dir))
     aligner, metrics, run = train_aligner(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
     if _stopped_early(metrics, cfg.steps, run):
         return 0
     command = (f"hydra-env train-aligner {cfg.sender} --receiver {cfg.receiver} --steps {cfg.steps} "
-               f"--train-sequences {cfg.train_sequences} --hidden {cfg.hidden} --blocks {cfg.blocks} --seed {cfg.seed}")
+               f"--train-sequences {cfg.train_sequences} --hidden {cfg.hidden} --blocks {cfg.blocks} --seed {cfg.seed}"
+               + (f" --lr {cfg.lr:g}" if cfg.lr != AlignerTrainConfig.lr else "")
+               + (f" --train-encoder --encoder-lr {cfg.encoder_lr:g}" if cfg.train_encoder else "")
+               + (f" --init-from {cfg.init_from}" if cfg.init_from else ""))
+    if cfg.init_from:  # the aligner it started from is replaced when both have one name: keep its recipe
+        command = f"{aligner_card(cfg.init_from, args.zoo_dir).training_command} && {command}"
     validation = metrics.pop("validation")
     card = save_aligner(aligner, cfg.name, "heal", command, metrics, validation, root=args.zoo_dir)
     _print_validation(cfg.name, validation)
@@ -87,7 +93,9 @@ def _cmd_train_baselines(args: argparse.Namespace) -> int:
     for sender in args.heal_kinds:
         options = _HEAL_OPTIONS.get(sender, {})
         ns = argparse.Namespace(**{**vars(args), "sender": sender, "receiver": "pp-d0-s0", "steps": args.aligner_steps,
-                                   "hidden": options.get("hidden", 64), "blocks": options.get("blocks", 1), **options})
+                                   "hidden": options.get("hidden", 64), "blocks": options.get("blocks", 1),
+                                   "lr": 3e-3, "train_encoder": False, "encoder_lr": 1e-3, "init_from": None,
+                                   **options})
         _cmd_train_aligner(ns)
     if not args.no_e2e:
         ns = argparse.Namespace(**{**vars(args), "base": "pp-d0-s0", "kinds": list(_E2E_KINDS),
@@ -121,6 +129,12 @@ def add_commands(sub: argparse._SubParsersAction, command: Callable[..., argpars
     al.add_argument("--steps", type=positive_int, default=ALIGNER_STEPS, help="optimizer steps")
     al.add_argument("--hidden", type=positive_int, default=ALIGNER_OPTIONS["hidden"], help="the aligner's width")
     al.add_argument("--blocks", type=int, default=ALIGNER_OPTIONS["blocks"], help="its separable residual blocks")
+    al.add_argument("--lr", type=float, default=3e-3, help="peak learning rate of the aligner (1e-3 to fine-tune one)")
+    al.add_argument("--train-encoder", action="store_true",
+                    help="also train the aligner's own copy of the sender's encoder (HEAL's recipe; slower)")
+    al.add_argument("--encoder-lr", type=float, default=1e-3, help="peak learning rate of that encoder")
+    al.add_argument("--init-from", default=None, metavar="ALIGNER",
+                    help="start from this zoo aligner's weights (e.g. the frozen-encoder heal-SENDER)")
     _common(al, positive_int)
     al.set_defaults(func=_cmd_train_aligner)
 

@@ -258,3 +258,50 @@ def test_train_aligner_end_to_end_saves_a_card_and_resumes(tiny_zoo, tmp_path):
     card = save_aligner(aligner, cfg.name, "heal", "hydra-env train-aligner ...", metrics, val, root=root)
     assert card.training["steps_done"] == 3 and card.name == "heal-voxelnet-d0-s4"
     assert load_aligner(cfg.name, root)[0] == card
+
+
+def test_heal_with_the_senders_encoder_trained_too(tiny_zoo, tmp_path):
+    """HEAL's own recipe: the aligner carries a copy of the sender's encoder, started from the shipped
+    one and from an existing aligner, trained through the frozen ego with BatchNorm statistics kept;
+    it round-trips through the zoo, and the env encodes the agent's scan with it."""
+    from hydra_env.data.synthetic import DatasetConfig, SyntheticDataset
+    from hydra_env.env.messages import MessageCache
+    from hydra_env.perception.training.train_aligner import AlignerTrainConfig, _new_aligner, train_aligner
+
+    root = tmp_path / "zoo"
+    shutil.copytree(tiny_zoo, root)
+    src, dst = _infos(root)
+    torch.manual_seed(5)
+    start = FeatureAligner(src, dst, hidden=8, blocks=1)
+    save_aligner(start, "heal-voxelnet-d0-s4", "heal", "hydra-env train-aligner voxelnet-d0-s4 --hidden 8", {}, {},
+                 root=root)
+    cfg = AlignerTrainConfig(sender=SENDER, steps=2, train_sequences=1, val_sequences=1, frame_stride=15, hidden=8,
+                             train_encoder=True, init_from="heal-voxelnet-d0-s4", log_every=1,
+                             out_dir=str(tmp_path / "runs"))
+    sender = zoo.load(SENDER, root)
+    shipped = {k: v.clone() for k, v in sender.encoder.state_dict().items()}
+    fresh = _new_aligner(cfg, sender, zoo.load_collaborative(RECEIVER, root), str(root))
+    for k, v in fresh.state_dict().items():
+        assert torch.equal(v, shipped[k.removeprefix("encoder.")] if k.startswith("encoder.") else start.state_dict()[k])
+    with pytest.raises(ValueError, match="another width or depth"):
+        _new_aligner(replace(cfg, hidden=16), sender, zoo.load_collaborative(RECEIVER, root), str(root))
+
+    aligner, metrics, _ = train_aligner(cfg, progress=False, zoo_dir=str(root))
+    tuned = aligner.encoder.state_dict()
+    assert any(not torch.equal(v, shipped[k]) for k, v in tuned.items() if v.is_floating_point())  # it trained
+    assert all(torch.equal(v, shipped[k]) for k, v in tuned.items() if "running_" in k)  # BN statistics kept
+    val = metrics.pop("validation")
+    assert val["h_p"]["ap"]["0.5"]["total"] > 0.3
+    card = save_aligner(aligner, cfg.name, "heal", "cmd", metrics, val, root=root)
+    assert card.options == {"hidden": 8, "blocks": 1, "encoder": True}
+    _, loaded = load_aligner(cfg.name, root)
+
+    cache = MessageCache(SyntheticDataset(DatasetConfig(seed=11, num_sequences=1, num_frames=2, domains=("d0",))),
+                         zoo_dir=str(root), aligners=(cfg.name,))
+    points = cache.points(0, 0, 1, "d0")
+    expected = loaded.align_points(points)
+    assert torch.allclose(cache.adapted(0, 0, 1, SENDER, "d0"), expected)
+    with torch.no_grad():
+        assert not torch.allclose(expected, loaded(cache.message(0, 0, 1, SENDER, "d0").features))
+    with pytest.raises(ValueError, match="no encoder of its own"):
+        start.align_points(points)

@@ -65,7 +65,7 @@ class MessageCache:
     the RSS beyond the caches' bytes has grown by ``heap_slack`` since its last trim (None: never;
     see :mod:`hydra_env.runtime`). ``aligners`` names zoo aligners trained for ``ego_model``: a
     message of an aligner's sender model is aligned by it (for stage 1 and the local decoding)
-    instead of adapted.
+    instead of adapted; an aligner with its own encoder encodes the agent's scan itself.
     """
 
     def __init__(self, source: FrameSource, ego_model: str = "pp-d0-s0", cache_entries: int = 4096,
@@ -156,8 +156,14 @@ class MessageCache:
         loaded, else resampled and padded / cut (what a naive ego fuses)."""
         msg = self.message(sequence, index, agent_index, model, domain)
         if model in self.aligners:
-            return self.cache.get(("aligned", sequence, index, agent_index, model, domain),
-                                  lambda: self.aligners[model](msg.features))
+            aligner = self.aligners[model]
+            if aligner.encoder is not None:  # HEAL-trained encoder: the map it sends comes from the scan
+                def align() -> torch.Tensor:
+                    return aligner.align_points(self.points(sequence, index, agent_index, domain))
+            else:
+                def align() -> torch.Tensor:
+                    return aligner(msg.features)
+            return self.cache.get(("aligned", sequence, index, agent_index, model, domain), align)
         if msg.info.feature_channels == self.ego_info.feature_channels and msg.info.feature_grid == self.ego_info.feature_grid:
             return msg.features  # same shape: adapt is the identity, nothing to cache twice
 

@@ -14,6 +14,10 @@ the kind's shipped encoder stays as it is and a small :class:`FeatureAligner` is
 
 Unlike :func:`hydra_env.perception.adapt.adapt` (shapes fit, semantics do not), an aligner is trained
 with the receiver's detection loss, so its output means what the ego's own map means.
+
+With ``encoder=True`` the aligner also carries its own copy of the sender's encoder, fine-tuned
+through the frozen ego as HEAL trains a new agent (:meth:`FeatureAligner.align_points` encodes a
+scan with it); the agent's own boxes still come from its shipped detector.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import torch
 from torch import nn
 
 from hydra_env.perception.adapt import resample_grid
+from hydra_env.perception.detector import build_encoder, to_point_tensors
 from hydra_env.perception.fusion import Conv1x1, SeparableBlock
 from hydra_env.perception.types import ALIGNER_OPTIONS, ModelInfo
 
@@ -34,11 +39,17 @@ class FeatureAligner(nn.Module):
     """Sender map ``(C_s, H_s, W_s)`` (or a batch) on the sender's grid -> ``(C_t, H_t, W_t)`` on the receiver's."""
 
     def __init__(self, source: ModelInfo, target: ModelInfo, hidden: int = ALIGNER_OPTIONS["hidden"],
-                 blocks: int = ALIGNER_OPTIONS["blocks"]) -> None:
+                 blocks: int = ALIGNER_OPTIONS["blocks"], encoder: bool = False) -> None:
         super().__init__()
         for name, value, low in (("hidden", hidden, 1), ("blocks", blocks, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"FeatureAligner: {name} must be an int >= {low}; got {value!r}")
+        if not isinstance(encoder, bool):
+            raise ValueError(f"FeatureAligner: encoder must be a bool; got {encoder!r}")
+        self.encoder = build_encoder(source.arch) if encoder else None
+        if self.encoder is not None and (self.encoder.out_channels != source.feature_channels
+                                         or self.encoder.out_grid != source.feature_grid):
+            raise ValueError(f"FeatureAligner: a {source.arch} encoder does not produce {source.name}'s maps")
         self.source = source
         self.target = target
         self.hidden = hidden
@@ -52,8 +63,16 @@ class FeatureAligner(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def options(self) -> dict[str, Any]:
-        """The constructor's width and depth (what an aligner card records)."""
-        return {"hidden": self.hidden, "blocks": self.num_blocks}
+        """The constructor's width, depth and, when it has one, ``encoder`` (what an aligner card records)."""
+        return {"hidden": self.hidden, "blocks": self.num_blocks, **({"encoder": True} if self.encoder else {})}
+
+    @torch.no_grad()
+    def align_points(self, points) -> torch.Tensor:  # noqa: ANN001 (np.ndarray | torch.Tensor)
+        """The aligned map ``(C_t, H_t, W_t)`` of one base-frame cloud ``(N, 4)`` through the aligner's own encoder."""
+        if self.encoder is None:
+            raise ValueError(f"FeatureAligner of {self.source.name} has no encoder of its own: align its maps")
+        self.eval()
+        return self(self.encoder(to_point_tensors(points))[0])
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         single = features.ndim == 3

@@ -4,9 +4,13 @@ HEAL (Lu et al., ICLR 2024) adds a new agent kind without touching the collabora
 ego's pyramid fusion and fused head stay frozen, and the new kind's model is trained *alone*
 (single-agent, its own scans and ground truth) through them, with the detection loss on the
 frozen head and the foreground loss on the frozen fusion's confidence maps. The new agent then
-writes maps the ego decodes as its own. Here the kind's shipped encoder stays frozen too and only a
-:class:`~hydra_env.perception.aligner.FeatureAligner` behind it is trained (the cheap variant the
-issue allows), on the kind's maps cached once (:func:`~hydra_env.perception.training.fusion_data.cache_frames`).
+writes maps the ego decodes as its own. By default the kind's shipped encoder stays frozen too and
+only a :class:`~hydra_env.perception.aligner.FeatureAligner` behind it is trained (the cheap variant
+the issue allows), on the kind's maps cached once (:func:`~hydra_env.perception.training.fusion_data.cache_frames`).
+With ``train_encoder`` the aligner carries its own copy of the sender's encoder, started from the
+shipped one (BatchNorm statistics kept) and trained with it, as HEAL trains a new agent; each step
+then encodes its clouds (the training scans are ray-cast once and kept as point clouds).
+``init_from`` starts the aligner from an existing one (e.g. the frozen-encoder aligner).
 
 Validation (the card's ``validation``): local decoding AP (one agent's map alone through the ego's
 collaborative path, on the validation split) of the aligned kind, of the same kind through the
@@ -26,13 +30,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from hydra_env.data.synthetic import DatasetConfig
+from hydra_env.data.synthetic import DatasetConfig, SyntheticDataset
 from hydra_env.metrics import DetectionAccumulator
 from hydra_env.perception import zoo
 from hydra_env.perception.aligner import ALIGNER_OPTIONS, FeatureAligner
+from hydra_env.perception.aligner_zoo import load_aligner
 from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.fusion import foreground_loss
+from hydra_env.perception.grid import base_frame_points, crop_to_range
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
 from hydra_env.perception.training.config import ALIGNER_STEPS, ALIGNER_TRAIN_SEQUENCES, TRAIN_DATA_SEED, VAL_DATA_SEED
 from hydra_env.perception.training.fusion_data import CachedFrame, FusionGroup, cache_kinds, group_truth, member_boxes
@@ -40,7 +46,8 @@ from hydra_env.perception.training.loop import LoopSettings, optimise
 from hydra_env.perception.training.train_collaborative import foreground_target
 from hydra_env.perception.types import Detections
 
-__all__ = ["AlignerTrainConfig", "aligned_map_loss", "aligner_loss", "evaluate_local_decoding", "train_aligner"]
+__all__ = ["AlignerTrainConfig", "aligned_map_loss", "aligner_loss", "evaluate_local_decoding", "train_aligner",
+           "training_clouds"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +69,12 @@ class AlignerTrainConfig:
     frame_stride: int = 3
     hidden: int = ALIGNER_OPTIONS["hidden"]
     blocks: int = ALIGNER_OPTIONS["blocks"]
+    train_encoder: bool = False
+    """Train the aligner's own copy of the sender's encoder too (HEAL's recipe)."""
+    encoder_lr: float = 1e-3
+    """Peak learning rate of that encoder."""
+    init_from: str | None = None
+    """Zoo aligner whose aligner weights (not its encoder) start the run."""
     seed: int = 0
     max_minutes: float | None = None
     """Stop (with a checkpoint) after this much training time; a rerun resumes."""
@@ -81,8 +94,12 @@ class AlignerTrainConfig:
                 raise ValueError(f"AlignerTrainConfig.{name} must be an int >= 1; got {v!r}")
         if not isinstance(self.blocks, int) or isinstance(self.blocks, bool) or self.blocks < 0:
             raise ValueError(f"AlignerTrainConfig.blocks must be an int >= 0; got {self.blocks!r}")
-        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
-            raise ValueError(f"AlignerTrainConfig.lr must be a number > 0; got {self.lr!r}")
+        for name in ("lr", "encoder_lr"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"AlignerTrainConfig.{name} must be a number > 0; got {v!r}")
+        if not isinstance(self.train_encoder, bool):
+            raise ValueError(f"AlignerTrainConfig.train_encoder must be a bool; got {self.train_encoder!r}")
 
     @property
     def name(self) -> str:
@@ -133,17 +150,21 @@ def evaluate_local_decoding(receiver: CollaborativeModel, frames: Sequence[Cache
 
 
 def validate(aligner: FeatureAligner, receiver: CollaborativeModel, sender_det: Detector,
-             sender_frames: Sequence[CachedFrame], ego_frames: Sequence[CachedFrame]) -> dict[str, Any]:
+             sender_frames: Sequence[CachedFrame], ego_frames: Sequence[CachedFrame],
+             tuned_frames: Sequence[CachedFrame] | None = None) -> dict[str, Any]:
     """Local-decoding AP of the aligned sender, the naively adapted sender, the sender's own detector
     and an H_P (the receiver's encoder on the same agents' ``d0``-of-the-receiver scans), and the
-    aligned / H_P ratio at each IoU (HEAL's point: after alignment the kind speaks the ego's language)."""
+    aligned / H_P ratio at each IoU (HEAL's point: after alignment the kind speaks the ego's language).
+    ``tuned_frames``: the same frames encoded by the aligner's own encoder, which the aligned row
+    then reads (the other rows keep the sender's shipped maps)."""
     from hydra_env.perception.adapt import adapt_to
 
     aligner.eval()
     receiver.eval()
     sender = aligner.source
     out = {
-        "aligned": evaluate_local_decoding(receiver, sender_frames, lambda f: receiver.decode_alone(aligner(f))),
+        "aligned": evaluate_local_decoding(receiver, tuned_frames if tuned_frames is not None else sender_frames,
+                                           lambda f: receiver.decode_alone(aligner(f))),
         "naive_adapt": evaluate_local_decoding(
             receiver, sender_frames, lambda f: receiver.decode_alone(adapt_to(f, sender, receiver.info))),
         "sender_detector": evaluate_local_decoding(receiver, sender_frames, lambda f: sender_det.decode(f, 0.1)),
@@ -158,10 +179,51 @@ def _sender_domain(cfg: AlignerTrainConfig, zoo_dir: str | None) -> str:
     return cfg.domain if cfg.domain is not None else zoo.card(cfg.sender, zoo_dir).info.domain
 
 
+def training_clouds(config: DatasetConfig, grid, domain: str, frame_stride: int  # noqa: ANN001 (BEVGrid)
+                    ) -> tuple[list[CachedFrame], dict[tuple[int, int], torch.Tensor]]:
+    """Every ``frame_stride``-th frame of ``config``: frames (ground truth, poses, hit counts; no maps)
+    and each agent's base-frame cloud cropped to ``grid``, keyed ``(frame, agent)`` (for training an
+    encoder, which must see the points)."""
+    dataset = SyntheticDataset(config)
+    frames: list[CachedFrame] = []
+    clouds: dict[tuple[int, int], torch.Tensor] = {}
+    for s in range(dataset.num_sequences):
+        for t in range(0, dataset.sequence_length(s), frame_stride):
+            fr = dataset.frame(s, t)
+            for a in range(fr.num_agents):
+                points = crop_to_range(base_frame_points(fr.scan(a, domain).points, fr.agent_sensor_heights[a]), grid)
+                clouds[(len(frames), a)] = torch.as_tensor(points, dtype=torch.float32)
+            counts = np.stack([fr.object_point_counts([a], domain) for a in range(fr.num_agents)])
+            frames.append(CachedFrame(fr.agent_poses.copy(), torch.zeros(fr.num_agents, 0), (), fr.agent_ids.copy(),
+                                      fr.agent_types.copy(), fr.object_boxes.copy(),
+                                      fr.object_labels.astype(np.int64), fr.object_ids.copy(), counts))
+    return frames, clouds
+
+
+def _new_aligner(cfg: AlignerTrainConfig, sender: Detector, receiver: CollaborativeModel,
+                 zoo_dir: str | None) -> FeatureAligner:
+    """The aligner to train: fresh or from ``cfg.init_from``, with its own copy of the sender's encoder if asked."""
+    aligner = FeatureAligner(sender.info, receiver.info, cfg.hidden, cfg.blocks, encoder=cfg.train_encoder)
+    if cfg.init_from is not None:
+        card, start = load_aligner(cfg.init_from, zoo_dir)
+        if (card.sender, card.receiver) != (cfg.sender, cfg.receiver):
+            raise ValueError(f"AlignerTrainConfig.init_from: {cfg.init_from!r} aligns {card.sender!r} to "
+                             f"{card.receiver!r}, not {cfg.sender!r} to {cfg.receiver!r}")
+        state = {k: v for k, v in start.state_dict().items() if not k.startswith("encoder.")}
+        missing = set(k for k in aligner.state_dict() if not k.startswith("encoder.")) - set(state)
+        if missing or any(state[k].shape != aligner.state_dict()[k].shape for k in state):
+            raise ValueError(f"AlignerTrainConfig.init_from: {cfg.init_from!r} has another width or depth than "
+                             f"hidden={cfg.hidden}, blocks={cfg.blocks}")
+        aligner.load_state_dict(state, strict=False)
+    if aligner.encoder is not None:
+        aligner.encoder.load_state_dict(sender.encoder.state_dict())
+    return aligner
+
+
 def train_aligner(cfg: AlignerTrainConfig, progress: bool = True,
                   zoo_dir: str | None = None) -> tuple[FeatureAligner, dict[str, Any], Path]:
-    """Train ``cfg``'s aligner (sender encoder, receiver fusion net and head all frozen); returns
-    the aligner, its training and validation figures, and the run folder."""
+    """Train ``cfg``'s aligner (receiver fusion net and head frozen; the sender's encoder too unless
+    ``cfg.train_encoder``); returns the aligner, its training and validation figures, and the run folder."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, 95])
     receiver = zoo.load_collaborative(cfg.receiver, zoo_dir)
@@ -169,31 +231,47 @@ def train_aligner(cfg: AlignerTrainConfig, progress: bool = True,
     sender = zoo.load(cfg.sender, zoo_dir)
     domain = _sender_domain(cfg, zoo_dir)
     ego_domain = receiver.info.domain
-    aligner = FeatureAligner(sender.info, receiver.info, cfg.hidden, cfg.blocks)
+    aligner = _new_aligner(cfg, sender, receiver, zoo_dir)
     run = Path(cfg.out_dir) / cfg.name
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
     domains = tuple(dict.fromkeys((domain, ego_domain)))
-    frames = cache_kinds(DatasetConfig(seed=TRAIN_DATA_SEED, num_sequences=cfg.train_sequences, num_frames=30,
-                                       domains=(domain,)), {"sender": (sender, domain)}, cfg.frame_stride,
-                         progress=progress)["sender"]
-    val = cache_kinds(DatasetConfig(seed=VAL_DATA_SEED, num_sequences=cfg.val_sequences, num_frames=30, domains=domains),
-                      {"sender": (sender, domain), "ego": (receiver.detector, ego_domain)}, 3, progress=progress)
-    pairs = [(i, a) for i, fr in enumerate(frames) for a in range(fr.num_agents)]
-    params = list(aligner.parameters())
-    optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=1e-2)
-    sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.05)
+    train_config = DatasetConfig(seed=TRAIN_DATA_SEED, num_sequences=cfg.train_sequences, num_frames=30,
+                                 domains=(domain,))
+    if cfg.train_encoder:
+        frames, clouds = training_clouds(train_config, sender.info.feature_grid, domain, cfg.frame_stride)
+        pairs = list(clouds)
+        groups = [{"params": list(aligner.encoder.parameters()), "lr": cfg.encoder_lr}]  # type: ignore[union-attr]
+        groups.append({"params": [p for n, p in aligner.named_parameters() if not n.startswith("encoder.")], "lr": cfg.lr})
+    else:
+        frames = cache_kinds(train_config, {"sender": (sender, domain)}, cfg.frame_stride, progress=progress)["sender"]
+        pairs = [(i, a) for i, fr in enumerate(frames) for a in range(fr.num_agents)]
+        groups = [{"params": list(aligner.parameters()), "lr": cfg.lr}]
+    params = [p for g in groups for p in g["params"]]
+    optim = torch.optim.AdamW(groups, weight_decay=1e-2)
+    sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=[g["lr"] for g in groups], total_steps=cfg.steps,
+                                                pct_start=0.05)
     receiver.eval()  # frozen: BN keeps its statistics
 
     def step_loss() -> dict[str, torch.Tensor]:
         aligner.train()
         batch = [FusionGroup(*pairs[j], ()) for j in rng.choice(len(pairs), size=cfg.batch_size, replace=False)]
-        return aligner_loss(aligner, receiver, frames, batch)
+        if aligner.encoder is None:
+            return aligner_loss(aligner, receiver, frames, batch)
+        aligner.encoder.eval()  # BatchNorm keeps the shipped statistics (batches of a few clouds); weights train
+        maps = aligner.encoder([clouds[(g.frame, g.ego)] for g in batch])
+        return aligned_map_loss(aligner(maps), receiver, frames, batch)
 
     settings = LoopSettings(cfg.steps, cfg.log_every, cfg.checkpoint_every, cfg.max_minutes, cfg.name, progress)
     step, seconds = optimise(run, aligner, optim, sched, params, rng, settings, step_loss)
     metrics: dict[str, Any] = {"steps": cfg.steps, "steps_done": step, "train_minutes": round(seconds / 60, 1),
                                "train_maps": len(pairs), "domain": domain}
     if step >= cfg.steps:
-        metrics["validation"] = validate(aligner, receiver, sender, val["sender"], val["ego"])
+        val_encoders = {"sender": (sender, domain), "ego": (receiver.detector, ego_domain)}
+        if aligner.encoder is not None:  # the aligned kind's maps come from the aligner's own encoder
+            tuned = Detector(sender.info, aligner.encoder)
+            val_encoders["tuned"] = (tuned, domain)
+        val = cache_kinds(DatasetConfig(seed=VAL_DATA_SEED, num_sequences=cfg.val_sequences, num_frames=30,
+                                        domains=domains), val_encoders, 3, progress=progress)
+        metrics["validation"] = validate(aligner, receiver, sender, val["sender"], val["ego"], val.get("tuned"))
     return aligner.eval(), metrics, run
