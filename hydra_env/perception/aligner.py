@@ -64,7 +64,7 @@ class FeatureAligner(nn.Module):
 
     def options(self) -> dict[str, Any]:
         """The constructor's width, depth and, when it has one, ``encoder`` (what an aligner card records)."""
-        return {"hidden": self.hidden, "blocks": self.num_blocks, **({"encoder": True} if self.encoder else {})}
+        return {"hidden": self.hidden, "blocks": self.num_blocks, **({"encoder": True} if self.encoder is not None else {})}
 
     @torch.no_grad()
     def align_points(self, points) -> torch.Tensor:  # noqa: ANN001 (np.ndarray | torch.Tensor)
