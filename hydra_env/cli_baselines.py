@@ -90,12 +90,14 @@ def _cmd_train_e2e(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_baselines(args: argparse.Namespace) -> int:
+    from hydra_env.perception.training.train_aligner import AlignerTrainConfig
+
     for sender in args.heal_kinds:
         options = _HEAL_OPTIONS.get(sender, {})
         ns = argparse.Namespace(**{**vars(args), "sender": sender, "receiver": "pp-d0-s0", "steps": args.aligner_steps,
                                    "hidden": options.get("hidden", 64), "blocks": options.get("blocks", 1),
-                                   "lr": 3e-3, "train_encoder": False, "encoder_lr": 1e-3, "init_from": None,
-                                   **options})
+                                   "lr": AlignerTrainConfig.lr, "train_encoder": False,
+                                   "encoder_lr": AlignerTrainConfig.encoder_lr, "init_from": None, **options})
         _cmd_train_aligner(ns)
     if not args.no_e2e:
         ns = argparse.Namespace(**{**vars(args), "base": "pp-d0-s0", "kinds": list(_E2E_KINDS),

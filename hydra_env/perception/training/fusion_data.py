@@ -91,16 +91,24 @@ def cache_kinds(config: DatasetConfig | FrameSource, encoders: Mapping[str, tupl
             grid = detector.info.feature_grid
             maps, dets = [], []
             for a in range(frame.num_agents):
-                points = crop_to_range(base_frame_points(frame.scan(a, domain).points, frame.agent_sensor_heights[a]),
-                                       grid)
-                f = detector.encode(points)
+                f = detector.encode(agent_points(frame, a, domain, grid))
                 maps.append(f.to(torch.float16))
                 dets.append(detector.decode(f, score_threshold))
-            counts = np.stack([frame.object_point_counts([a], domain) for a in range(frame.num_agents)])
-            out[kind].append(CachedFrame(frame.agent_poses.copy(), torch.stack(maps), tuple(dets), frame.agent_ids.copy(),
-                                         frame.agent_types.copy(), frame.object_boxes.copy(),
-                                         frame.object_labels.astype(np.int64), frame.object_ids.copy(), counts))
+            out[kind].append(cached_frame(frame, domain, torch.stack(maps), tuple(dets)))
     return out
+
+
+def cached_frame(frame, domain: str, maps: torch.Tensor, detections: tuple[Detections, ...]) -> CachedFrame:  # noqa: ANN001
+    """A generated frame's poses, objects and per-agent hit counts of its ``domain`` scans, with ``maps``
+    and ``detections`` (what :func:`cache_kinds` keeps of each frame)."""
+    counts = np.stack([frame.object_point_counts([a], domain) for a in range(frame.num_agents)])
+    return CachedFrame(frame.agent_poses.copy(), maps, detections, frame.agent_ids.copy(), frame.agent_types.copy(),
+                       frame.object_boxes.copy(), frame.object_labels.astype(np.int64), frame.object_ids.copy(), counts)
+
+
+def agent_points(frame, agent: int, domain: str, grid) -> np.ndarray:  # noqa: ANN001
+    """The agent's ``domain`` scan as base-frame points cropped to ``grid`` (what its encoder reads)."""
+    return crop_to_range(base_frame_points(frame.scan(agent, domain).points, frame.agent_sensor_heights[agent]), grid)
 
 
 def neighbours(frame: CachedFrame, ego: int, comm_range: float) -> np.ndarray:

@@ -38,10 +38,10 @@ from hydra_env.perception.aligner_zoo import load_aligner
 from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.fusion import foreground_loss
-from hydra_env.perception.grid import base_frame_points, crop_to_range
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
 from hydra_env.perception.training.config import ALIGNER_STEPS, ALIGNER_TRAIN_SEQUENCES, TRAIN_DATA_SEED, VAL_DATA_SEED
-from hydra_env.perception.training.fusion_data import CachedFrame, FusionGroup, cache_kinds, group_truth, member_boxes
+from hydra_env.perception.training.fusion_data import (CachedFrame, FusionGroup, agent_points, cache_kinds, cached_frame,
+                                                       group_truth, member_boxes)
 from hydra_env.perception.training.loop import LoopSettings, optimise
 from hydra_env.perception.training.train_collaborative import foreground_target
 from hydra_env.perception.types import Detections
@@ -191,12 +191,8 @@ def training_clouds(config: DatasetConfig, grid, domain: str, frame_stride: int 
         for t in range(0, dataset.sequence_length(s), frame_stride):
             fr = dataset.frame(s, t)
             for a in range(fr.num_agents):
-                points = crop_to_range(base_frame_points(fr.scan(a, domain).points, fr.agent_sensor_heights[a]), grid)
-                clouds[(len(frames), a)] = torch.as_tensor(points, dtype=torch.float32)
-            counts = np.stack([fr.object_point_counts([a], domain) for a in range(fr.num_agents)])
-            frames.append(CachedFrame(fr.agent_poses.copy(), torch.zeros(fr.num_agents, 0), (), fr.agent_ids.copy(),
-                                      fr.agent_types.copy(), fr.object_boxes.copy(),
-                                      fr.object_labels.astype(np.int64), fr.object_ids.copy(), counts))
+                clouds[(len(frames), a)] = torch.as_tensor(agent_points(fr, a, domain, grid), dtype=torch.float32)
+            frames.append(cached_frame(fr, domain, torch.zeros(fr.num_agents, 0), ()))
     return frames, clouds
 
 
