@@ -21,11 +21,17 @@ __all__ = ["add_commands"]
 
 _HEAL_KINDS = tuple(a.removeprefix("heal-") for a in HEAL_ALIGNERS)
 _E2E_KINDS = _HEAL_KINDS
-_HEAL_OPTIONS: dict[str, dict[str, int]] = {
-    "voxelnet-d0-s4": {"hidden": 96, "blocks": 2, "steps": 2400, "train_sequences": 14},
+_HEAL_STAGES: dict[str, tuple[dict[str, Any], ...]] = {
+    "voxelnet-d0-s4": (
+        {"hidden": 96, "blocks": 2, "steps": 2400, "train_sequences": 14},
+        {"hidden": 96, "blocks": 2, "steps": 1200, "train_sequences": 14, "lr": 1e-3, "train_encoder": True,
+         "init_from": "heal-voxelnet-d0-s4"},
+    ),
 }
-"""Per-kind settings of the shipped HEAL aligners where they differ from the defaults (VoxelNet's
-default-size aligner reached 0.71 of an H_P's local decoding, this one 0.79; docs/benchmarks.md)."""
+"""Per-kind training stages of the shipped HEAL aligners where they differ from one default run.
+VoxelNet's default-size aligner reached 0.71 of an H_P's local decoding, a wider one 0.79; fine-tuning
+its own copy of VoxelNet's encoder from that one (HEAL's recipe) 0.87 (docs/benchmarks.md). Each
+stage's settings override the run's; a stage's ``steps`` overrides ``--aligner-steps``."""
 
 
 def _print_validation(name: str, validation: dict[str, Any]) -> None:
@@ -43,6 +49,12 @@ def _stopped_early(metrics: dict[str, Any], steps: int, run: Path) -> bool:
 
 
 def _cmd_train_aligner(args: argparse.Namespace) -> int:
+    _train_aligner(args)
+    return 0
+
+
+def _train_aligner(args: argparse.Namespace) -> bool:
+    """Train and save one aligner as ``args`` say; False where it stopped early (``--max-minutes``)."""
     from hydra_env.perception.aligner_zoo import aligner_card, save_aligner
     from hydra_env.perception.training.config import ALIGNER_TRAIN_SEQUENCES
     from hydra_env.perception.training.train_aligner import AlignerTrainConfig, train_aligner
@@ -54,7 +66,7 @@ def _cmd_train_aligner(args: argparse.Namespace) -> int:
                              out_dir=str(args.out_dir))
     aligner, metrics, run = train_aligner(cfg, progress=not args.quiet, zoo_dir=args.zoo_dir)
     if _stopped_early(metrics, cfg.steps, run):
-        return 0
+        return False
     command = (f"hydra-env train-aligner {cfg.sender} --receiver {cfg.receiver} --steps {cfg.steps} "
                f"--train-sequences {cfg.train_sequences} --hidden {cfg.hidden} --blocks {cfg.blocks} --seed {cfg.seed}"
                + (f" --lr {cfg.lr:g}" if cfg.lr != AlignerTrainConfig.lr else "")
@@ -67,7 +79,7 @@ def _cmd_train_aligner(args: argparse.Namespace) -> int:
     _print_validation(cfg.name, validation)
     print(f"{cfg.name}: aligned / H_P local decoding {validation['aligned_over_h_p']}; "
           f"{metrics['train_minutes']} min; saved ({card.num_parameters} parameters)")
-    return 0
+    return True
 
 
 def _cmd_train_e2e(args: argparse.Namespace) -> int:
@@ -91,14 +103,16 @@ def _cmd_train_e2e(args: argparse.Namespace) -> int:
 
 def _cmd_train_baselines(args: argparse.Namespace) -> int:
     from hydra_env.perception.training.train_aligner import AlignerTrainConfig
+    from hydra_env.perception.types import ALIGNER_OPTIONS
 
     for sender in args.heal_kinds:
-        options = _HEAL_OPTIONS.get(sender, {})
-        ns = argparse.Namespace(**{**vars(args), "sender": sender, "receiver": "pp-d0-s0", "steps": args.aligner_steps,
-                                   "hidden": options.get("hidden", 64), "blocks": options.get("blocks", 1),
-                                   "lr": AlignerTrainConfig.lr, "train_encoder": False,
-                                   "encoder_lr": AlignerTrainConfig.encoder_lr, "init_from": None, **options})
-        _cmd_train_aligner(ns)
+        for stage in _HEAL_STAGES.get(sender, ({},)):
+            ns = argparse.Namespace(**{**vars(args), "sender": sender, "receiver": "pp-d0-s0",
+                                       "steps": args.aligner_steps, **ALIGNER_OPTIONS,
+                                       "lr": AlignerTrainConfig.lr, "train_encoder": False,
+                                       "encoder_lr": AlignerTrainConfig.encoder_lr, "init_from": None, **stage})
+            if not _train_aligner(ns):  # a later stage starts from this one: resume this one first
+                break
     if not args.no_e2e:
         ns = argparse.Namespace(**{**vars(args), "base": "pp-d0-s0", "kinds": list(_E2E_KINDS),
                                    "name": "e2e-pp-d0-s0", "steps": args.e2e_steps})

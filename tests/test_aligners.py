@@ -286,7 +286,8 @@ def test_heal_with_the_senders_encoder_trained_too(tiny_zoo, tmp_path):
     with pytest.raises(ValueError, match="another width or depth"):
         _new_aligner(replace(cfg, hidden=16), sender, zoo.load_collaborative(RECEIVER, root), str(root))
 
-    aligner, metrics, _ = train_aligner(cfg, progress=False, zoo_dir=str(root))
+    aligner, metrics, run = train_aligner(cfg, progress=False, zoo_dir=str(root))
+    assert run.name == "heal-voxelnet-d0-s4-encoder"  # apart from the frozen-encoder run it started from
     tuned = aligner.encoder.state_dict()
     assert any(not torch.equal(v, shipped[k]) for k, v in tuned.items() if v.is_floating_point())  # it trained
     assert all(torch.equal(v, shipped[k]) for k, v in tuned.items() if "running_" in k)  # BN statistics kept
@@ -305,3 +306,46 @@ def test_heal_with_the_senders_encoder_trained_too(tiny_zoo, tmp_path):
         assert not torch.allclose(expected, loaded(cache.message(0, 0, 1, SENDER, "d0").features))
     with pytest.raises(ValueError, match="no encoder of its own"):
         start.align_points(points)
+
+
+def test_open_run_refuses_a_checkpoint_of_another_configuration(tmp_path):
+    """A rerun resumes only its own run: a checkpoint of another configuration (say the frozen-encoder
+    stage of the same aligner) is refused by name, while limits and a longer run are not."""
+    from hydra_env.perception.training.checkpoint import checkpoint_paths, open_run
+
+    cfg = {"sender": SENDER, "steps": 4, "lr": 3e-3, "train_encoder": False, "max_minutes": None, "out_dir": "runs"}
+    run = open_run(tmp_path / "heal", cfg)
+    assert open_run(run, {**cfg, "lr": 1e-3}) == run  # no checkpoint yet: nothing to protect
+    for path in checkpoint_paths(run):
+        path.write_bytes(b"{}")
+    open_run(run, {**cfg, "lr": 1e-3, "max_minutes": 5.0, "out_dir": "elsewhere"})
+    open_run(run, {**cfg, "lr": 1e-3, "steps": 8})  # the run goes on to more steps
+    with pytest.raises(ValueError, match=r"another configuration.*'steps': \(8, 6\)"):
+        open_run(run, {**cfg, "lr": 1e-3, "steps": 6})
+    with pytest.raises(ValueError, match=r"'lr': \(0.001, 0.003\).*'train_encoder': \(False, True\)"):
+        open_run(run, {**cfg, "steps": 8, "train_encoder": True})
+    assert json.loads((run / "config.json").read_text())["steps"] == 8  # a refusal records nothing
+
+
+def test_train_baselines_runs_voxelnets_two_heal_stages_in_order(monkeypatch):
+    """``train-baselines`` reproduces the shipped X_V aligner: the wide frozen-encoder aligner, then its
+    encoder fine-tuned from it; a stage stopped by --max-minutes ends that kind, not the others."""
+    from hydra_env import cli, cli_baselines
+
+    calls: list[tuple[str, int, bool, str | None, float]] = []
+    finished = {"second-d0-s3": True, "voxelnet-d0-s4": True}
+
+    def fake(ns):
+        calls.append((ns.sender, ns.steps, ns.train_encoder, ns.init_from, ns.lr))
+        return finished[ns.sender]
+
+    monkeypatch.setattr(cli_baselines, "_train_aligner", fake)
+    argv = ["train-baselines", "--no-e2e", "--heal-kinds", "voxelnet-d0-s4", "second-d0-s3", "--aligner-steps", "7"]
+    assert cli.main(argv) == 0
+    assert calls == [("voxelnet-d0-s4", 2400, False, None, 3e-3),
+                     ("voxelnet-d0-s4", 1200, True, "heal-voxelnet-d0-s4", 1e-3),
+                     ("second-d0-s3", 7, False, None, 3e-3)]
+    calls.clear()
+    finished["voxelnet-d0-s4"] = False
+    assert cli.main(argv) == 0
+    assert [c[:3] for c in calls] == [("voxelnet-d0-s4", 2400, False), ("second-d0-s3", 7, False)]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -14,12 +15,37 @@ from torch import nn
 
 from hydra_env.perception.zoo import write_atomic
 
-__all__ = ["checkpoint_paths", "load_checkpoint", "save_checkpoint"]
+__all__ = ["checkpoint_paths", "load_checkpoint", "open_run", "save_checkpoint"]
+
+RESUMABLE_FIELDS = ("max_minutes", "out_dir", "log_every", "checkpoint_every")
+"""Config fields a rerun may change and still resume the run's checkpoint (``steps`` may also grow)."""
 
 
 def checkpoint_paths(run: Path) -> tuple[Path, Path]:
     """The weights file and the JSON state file of run folder ``run``."""
     return run / "checkpoint.safetensors", run / "checkpoint.json"
+
+
+def open_run(run: Path, config: dict[str, Any]) -> Path:
+    """Create run folder ``run`` and record ``config`` in its ``config.json``. Where the folder already
+    holds a checkpoint of another configuration (fields other than :data:`RESUMABLE_FIELDS`), raise
+    instead: resuming it would silently train (or skip to the end of) a different run. ``steps`` may
+    grow (the run continues), not shrink."""
+    run.mkdir(parents=True, exist_ok=True)
+    recorded = run / "config.json"
+    if recorded.exists() and all(p.exists() for p in checkpoint_paths(run)):
+        saved = {k: v for k, v in json.loads(recorded.read_text()).items() if k not in RESUMABLE_FIELDS}
+        wanted = {k: v for k, v in json.loads(json.dumps(config)).items() if k not in RESUMABLE_FIELDS}
+        if isinstance(saved.get("steps"), int) and isinstance(wanted.get("steps"), int) \
+                and wanted["steps"] >= saved["steps"]:
+            saved["steps"] = wanted["steps"]
+        if saved != wanted:
+            diff = {k: (saved.get(k), wanted.get(k)) for k in sorted(set(saved) | set(wanted))
+                    if saved.get(k) != wanted.get(k)}
+            raise ValueError(f"run folder {run} holds a checkpoint of another configuration (saved, requested): "
+                             f"{diff}; delete the folder or pass another --out-dir")
+    write_atomic(recorded, json.dumps(config, indent=1).encode())
+    return run
 
 
 def save_checkpoint(run: Path, model: nn.Module, optim: torch.optim.Optimizer, step: int, rng: np.random.Generator,

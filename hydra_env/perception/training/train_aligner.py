@@ -21,7 +21,6 @@ Resumable like the fusion training (checkpoint every ``checkpoint_every`` steps)
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -39,6 +38,7 @@ from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.fusion import foreground_loss
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
+from hydra_env.perception.training.checkpoint import open_run
 from hydra_env.perception.training.config import ALIGNER_STEPS, ALIGNER_TRAIN_SEQUENCES, TRAIN_DATA_SEED, VAL_DATA_SEED
 from hydra_env.perception.training.fusion_data import (CachedFrame, FusionGroup, agent_points, cache_kinds, cached_frame,
                                                        group_truth, member_boxes)
@@ -105,6 +105,12 @@ class AlignerTrainConfig:
     def name(self) -> str:
         """The aligner's zoo name: ``heal-<sender>`` for the default receiver, else ``heal-<sender>-to-<receiver>``."""
         return f"heal-{self.sender}" if self.receiver == "pp-d0-s0" else f"heal-{self.sender}-to-{self.receiver}"
+
+    @property
+    def run_name(self) -> str:
+        """Its run folder: the zoo name, ``-encoder`` added when the encoder trains too (that stage usually
+        starts from the frozen-encoder aligner of the same name, whose run must stay apart)."""
+        return f"{self.name}-encoder" if self.train_encoder else self.name
 
 
 def aligner_loss(aligner: FeatureAligner, receiver: CollaborativeModel, frames: Sequence[CachedFrame],
@@ -228,9 +234,7 @@ def train_aligner(cfg: AlignerTrainConfig, progress: bool = True,
     domain = _sender_domain(cfg, zoo_dir)
     ego_domain = receiver.info.domain
     aligner = _new_aligner(cfg, sender, receiver, zoo_dir)
-    run = Path(cfg.out_dir) / cfg.name
-    run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    run = open_run(Path(cfg.out_dir) / cfg.run_name, asdict(cfg))
     domains = tuple(dict.fromkeys((domain, ego_domain)))
     train_config = DatasetConfig(seed=TRAIN_DATA_SEED, num_sequences=cfg.train_sequences, num_frames=30,
                                  domains=(domain,))

@@ -17,7 +17,6 @@ plus one aligner per kind (``e2e-<kind>``, method ``e2e``). Resumable.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -35,6 +34,7 @@ from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.fusion import foreground_loss
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
+from hydra_env.perception.training.checkpoint import open_run
 from hydra_env.perception.training.config import E2E_STEPS, E2E_TRAIN_SEQUENCES, TRAIN_DATA_SEED, VAL_DATA_SEED
 from hydra_env.perception.training.fusion_data import (CachedFrame, FusionGroup, cache_kinds, draw_groups, group_truth,
                                                        member_boxes, relative_poses)
@@ -245,9 +245,7 @@ def train_e2e(cfg: E2ETrainConfig, progress: bool = True, zoo_dir: str | None = 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, 96])
     model = build_e2e(cfg, zoo_dir)
-    run = Path(cfg.out_dir) / cfg.name
-    run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    run = open_run(Path(cfg.out_dir) / cfg.name, asdict(cfg))
     frames = _cache(cfg, TRAIN_DATA_SEED, cfg.train_sequences, cfg.frame_stride, progress, zoo_dir)
     collab = model.collaborative
     aligner_params = list(model.aligners.parameters())

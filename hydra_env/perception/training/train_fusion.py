@@ -19,7 +19,6 @@ written every ``checkpoint_every`` steps and a rerun of the same command continu
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from hydra_env.perception import zoo
 from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.fusion import foreground_loss
 from hydra_env.perception.head import build_targets, collate_targets, head_loss
+from hydra_env.perception.training.checkpoint import open_run
 from hydra_env.perception.training.config import (FUSION_HEAD_LR_SCALE, FUSION_RESIDUAL, FUSION_VAL_GROUPS, TRAIN_DATA_SEED,
                                                   VAL_DATA_SEED)
 from hydra_env.perception.training.fusion_data import (CachedFrame, FusionGroup, cache_frames, draw_groups, group_truth,
@@ -187,9 +187,7 @@ def train_fusion(cfg: FusionTrainConfig, progress: bool = True, zoo_dir: str | N
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, 92])
     model = build_model(cfg, zoo_dir)
-    run = Path(cfg.out_dir) / f"{cfg.base}-fusion"
-    run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    run = open_run(Path(cfg.out_dir) / f"{cfg.base}-fusion", asdict(cfg))
     det = model.detector
     if frames is None:
         frames = cache_frames(DatasetConfig(seed=TRAIN_DATA_SEED, num_sequences=cfg.train_sequences, num_frames=30,
