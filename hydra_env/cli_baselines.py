@@ -30,7 +30,7 @@ _HEAL_STAGES: dict[str, tuple[dict[str, Any], ...]] = {
 }
 """Per-kind training stages of the shipped HEAL aligners where they differ from one default run.
 VoxelNet's default-size aligner reached 0.71 of an H_P's local decoding, a wider one 0.79; fine-tuning
-its own copy of VoxelNet's encoder from that one (HEAL's recipe) 0.87 (docs/benchmarks.md). Each
+its own copy of VoxelNet's encoder from that one (HEAL's recipe) 0.86 (docs/benchmarks.md). Each
 stage's settings override the run's; a stage's ``steps`` overrides ``--aligner-steps``."""
 
 
@@ -55,7 +55,7 @@ def _cmd_train_aligner(args: argparse.Namespace) -> int:
 
 def _train_aligner(args: argparse.Namespace) -> bool:
     """Train and save one aligner as ``args`` say; False where it stopped early (``--max-minutes``)."""
-    from hydra_env.perception.aligner_zoo import aligner_card, save_aligner
+    from hydra_env.perception.aligner_zoo import aligner_card, chained_training, save_aligner
     from hydra_env.perception.training.config import ALIGNER_TRAIN_SEQUENCES
     from hydra_env.perception.training.train_aligner import AlignerTrainConfig, train_aligner
 
@@ -72,8 +72,10 @@ def _train_aligner(args: argparse.Namespace) -> bool:
                + (f" --lr {cfg.lr:g}" if cfg.lr != AlignerTrainConfig.lr else "")
                + (f" --train-encoder --encoder-lr {cfg.encoder_lr:g}" if cfg.train_encoder else "")
                + (f" --init-from {cfg.init_from}" if cfg.init_from else ""))
-    if cfg.init_from:  # the aligner it started from is replaced when both have one name: keep its recipe
-        command = f"{aligner_card(cfg.init_from, args.zoo_dir).training_command} && {command}"
+    if cfg.init_from:  # the aligner it started from is replaced when both have one name: keep its recipe and cost
+        start = aligner_card(cfg.init_from, args.zoo_dir)
+        command = f"{start.training_command} && {command}"
+        metrics.update(chained_training(start.training, metrics, cfg.init_from))
     validation = metrics.pop("validation")
     card = save_aligner(aligner, cfg.name, "heal", command, metrics, validation, root=args.zoo_dir)
     _print_validation(cfg.name, validation)

@@ -349,3 +349,16 @@ def test_train_baselines_runs_voxelnets_two_heal_stages_in_order(monkeypatch):
     finished["voxelnet-d0-s4"] = False
     assert cli.main(argv) == 0
     assert [c[:3] for c in calls] == [("voxelnet-d0-s4", 2400, False), ("second-d0-s3", 7, False)]
+
+
+def test_a_chained_aligner_card_counts_every_stage():
+    """An aligner trained from another carries the whole chain's steps and minutes (the start's card
+    is overwritten when both have one name), a chain of chains included."""
+    from hydra_env.perception.aligner_zoo import chained_training
+
+    first = {"steps": 2400, "train_minutes": 23.6}
+    second = {"steps": 1200, "train_minutes": 7.6}
+    chained = chained_training(first, second, "heal-x")
+    assert chained == {"init_from": "heal-x", "total_steps": 3600, "total_minutes": 31.2}
+    third = chained_training({**second, **chained}, {"steps": 100, "train_minutes": 1.05}, "heal-x")
+    assert (third["total_steps"], third["total_minutes"]) == (3700, 32.2)

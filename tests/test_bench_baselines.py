@@ -45,6 +45,11 @@ def test_training_costs_come_from_the_shipped_cards():
     second = next(r for r in heal if r.kind == "second-d0-s3")
     card = aligner_card("heal-second-d0-s3")
     assert (second.steps, second.minutes) == (card.training["steps"], card.training["train_minutes"]) and second.minutes > 0
+    voxel = next(r for r in heal if r.kind == "voxelnet-d0-s4")  # two stages: frozen encoder, then fine-tuned
+    card = aligner_card("heal-voxelnet-d0-s4")
+    assert card.options["encoder"] and card.training["init_from"] == "heal-voxelnet-d0-s4"
+    assert voxel.steps == 2400 + card.training["steps"] == card.total_steps
+    assert voxel.minutes == card.total_minutes > card.training["train_minutes"] and "encoder" in voxel.note
     (e2e,) = [r for r in rows if r.method == "e2e"]
     assert e2e.kind == "*" and e2e.steps > 0 and e2e.minutes > 0
     assert rows[-1].method == "hydra, late" and rows[-1].minutes == 0.0

@@ -1,7 +1,7 @@
 """What each benchmarked method costs in training when a new agent kind joins, read from the zoo's cards.
 
 HyDRA's claim is that it needs no training for a new kind; the trained baselines do. HEAL trains one
-aligner per new kind against the frozen ego (its card's steps and minutes), E2E retrains the
+aligner per new kind against the frozen ego (its card's steps and minutes, every stage counted), E2E retrains the
 collaborative model and every kind's aligner together (the E2E card's figures), the other policies
 train nothing. The bench report prints this beside the AP tables when ``heal`` or ``e2e`` played.
 """
@@ -34,9 +34,10 @@ def _heal_rows(zoo_dir: str | None) -> list[TrainingCost]:
     for name in HEAL_ALIGNERS:
         if name in present:
             c = aligner_card(name, zoo_dir)
-            rows.append(TrainingCost("heal", c.sender, int(c.training.get("steps", 0)),
-                                     float(c.training.get("train_minutes", 0.0)),
-                                     "one aligner per new kind; the ego's fusion net and head stay frozen"))
+            note = "one aligner per new kind; the ego's fusion net and head stay frozen"
+            if c.options.get("encoder"):
+                note += "; with its own copy of the kind's encoder, fine-tuned after a frozen-encoder stage"
+            rows.append(TrainingCost("heal", c.sender, c.total_steps, c.total_minutes, note))
     return rows
 
 

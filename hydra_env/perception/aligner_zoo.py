@@ -27,7 +27,7 @@ from hydra_env.perception import zoo
 from hydra_env.perception.aligner import FeatureAligner
 
 __all__ = ["ALIGNER_METHODS", "ALIGNER_SUBDIR", "AlignerCard", "aligner_card", "aligner_root", "available_aligners",
-           "load_aligner", "save_aligner"]
+           "chained_training", "load_aligner", "save_aligner"]
 
 ALIGNER_SUBDIR = "aligners"
 """Aligners live in this folder of the zoo (apart from the models, which ``zoo.available`` lists)."""
@@ -51,6 +51,25 @@ class AlignerCard:
     num_parameters: int
     weights_sha256: str
     sha256: str
+
+    @property
+    def total_steps(self) -> int:
+        """Optimizer steps of every stage behind this aligner (its own, plus its ``--init-from`` chain)."""
+        return int(self.training.get("total_steps", self.training.get("steps", 0)))
+
+    @property
+    def total_minutes(self) -> float:
+        """Training minutes of every stage behind this aligner."""
+        return float(self.training.get("total_minutes", self.training.get("train_minutes", 0.0)))
+
+
+def chained_training(start: dict[str, Any], own: dict[str, Any], start_name: str) -> dict[str, Any]:
+    """Card fields of an aligner trained from aligner ``start_name`` (whose card's ``training`` is
+    ``start``): the start's name and the steps and minutes of the whole chain, so that a cost read
+    from the card counts every stage even where the start's own card was overwritten."""
+    steps = int(start.get("total_steps", start.get("steps", 0))) + int(own["steps"])
+    minutes = float(start.get("total_minutes", start.get("train_minutes", 0.0))) + float(own["train_minutes"])
+    return {"init_from": start_name, "total_steps": steps, "total_minutes": round(minutes, 1)}
 
 
 _TYPES: dict[str, type] = {"name": str, "method": str, "sender": str, "sender_weights_sha256": str, "receiver": str,
