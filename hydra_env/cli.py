@@ -519,8 +519,10 @@ def _cmd_zoo(args: argparse.Namespace) -> int:
     for name in aligners:
         a = aligner_card(name, args.zoo_dir)
         ratio = a.validation.get("aligned_over_h_p", {}).get("0.5")
-        print(f"{name:<22}{a.method:<8}{a.sender:<16}{a.receiver:<14}{a.training.get('steps', '-'):>6}"
-              f"{a.training.get('train_minutes', '-'):>9}  {'-' if ratio is None else f'{ratio:.3f}'}")
+        steps = a.total_steps if "steps" in a.training else "-"  # every stage of a chained aligner
+        minutes = a.total_minutes if "train_minutes" in a.training else "-"
+        print(f"{name:<22}{a.method:<8}{a.sender:<16}{a.receiver:<14}{steps:>6}"
+              f"{minutes:>9}  {'-' if ratio is None else f'{ratio:.3f}'}")
     return 0
 
 

@@ -70,3 +70,15 @@ def test_a_job_plays_each_trained_baseline_in_an_env_of_its_own():
     assert hydra.steps[0].domain_scores[x_s] < 0.05 and hydra.steps[0].routes[x_s] == "LATE"
     assert hydra_heal.steps[0].domain_scores[x_s] > 0.2 and hydra_heal.steps[0].routes[x_s] == "INTERMEDIATE"
     assert hydra_heal.steps[0].domain_scores[h_p] == hydra.steps[0].domain_scores[h_p]  # H_P maps are not aligned
+
+
+def test_zoo_listing_counts_every_stage_of_a_chained_aligner(capsys):
+    """``hydra-env zoo`` prints the shipped X_V aligner's steps and minutes over both its stages."""
+    from hydra_env.cli import main
+
+    assert main(["zoo"]) == 0
+    (line,) = [row for row in capsys.readouterr().out.splitlines() if row.startswith("heal-voxelnet-d0-s4 ")]
+    card = aligner_card("heal-voxelnet-d0-s4")
+    steps, minutes = line.split()[4:6]
+    assert (int(steps), float(minutes)) == (card.total_steps, card.total_minutes)
+    assert card.total_steps > card.training["steps"] and card.total_minutes > card.training["train_minutes"]
