@@ -123,12 +123,13 @@ def _domain_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001
                     scores[(s.kinds[a], r.job.noise, r.policy)].append(v)
     if not scores:
         return None
-    fig, (ax,) = _figure(1, width=6)
     keys = sorted(scores)
     several = len({p for _, _, p in keys}) > 1  # e.g. hydra and hydra_heal: label each box with its policy
+    fig, (ax,) = _figure(1, width=max(6.0, 0.45 * len(keys)), height=4.0 + (1.2 if several else 0.0))
     ax.boxplot([scores[k] for k in keys], showfliers=True)
     ax.set_xticks(range(1, len(keys) + 1),  # works on matplotlib 3.7+
-                  [f"{k}\nsigma {n:g}" + (f"\n{p}" if several else "") for k, n, p in keys])
+                  [f"{k}, sigma {n:g}" + (f", {p}" if several else "") for k, n, p in keys],
+                  rotation=90 if several else 0, fontsize=8)
     ax.set_ylabel("S_domain (Soft-AP)")
     ax.set_title("domain scores per agent kind")
     ax.grid(alpha=0.3, axis="y")
