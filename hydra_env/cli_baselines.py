@@ -21,11 +21,11 @@ __all__ = ["add_commands"]
 
 _HEAL_KINDS = tuple(a.removeprefix("heal-") for a in HEAL_ALIGNERS)
 _E2E_KINDS = _HEAL_KINDS
+_VOXELNET_ALIGNER: dict[str, Any] = {"hidden": 96, "blocks": 2, "train_sequences": 14}
 _HEAL_STAGES: dict[str, tuple[dict[str, Any], ...]] = {
     "voxelnet-d0-s4": (
-        {"hidden": 96, "blocks": 2, "steps": 2400, "train_sequences": 14},
-        {"hidden": 96, "blocks": 2, "steps": 1200, "train_sequences": 14, "lr": 1e-3, "train_encoder": True,
-         "init_from": "heal-voxelnet-d0-s4"},
+        {**_VOXELNET_ALIGNER, "steps": 2400},
+        {**_VOXELNET_ALIGNER, "steps": 1200, "lr": 1e-3, "train_encoder": True, "init_from": "heal-voxelnet-d0-s4"},
     ),
 }
 """Per-kind training stages of the shipped HEAL aligners where they differ from one default run.

@@ -55,21 +55,27 @@ class AlignerCard:
     @property
     def total_steps(self) -> int:
         """Optimizer steps of every stage behind this aligner (its own, plus its ``--init-from`` chain)."""
-        return int(self.training.get("total_steps", self.training.get("steps", 0)))
+        return _chain_totals(self.training)[0]
 
     @property
     def total_minutes(self) -> float:
         """Training minutes of every stage behind this aligner."""
-        return float(self.training.get("total_minutes", self.training.get("train_minutes", 0.0)))
+        return _chain_totals(self.training)[1]
+
+
+def _chain_totals(training: dict[str, Any]) -> tuple[int, float]:
+    """Steps and minutes of a card's whole training chain (its own figures where it has no chain)."""
+    return (int(training.get("total_steps", training.get("steps", 0))),
+            float(training.get("total_minutes", training.get("train_minutes", 0.0))))
 
 
 def chained_training(start: dict[str, Any], own: dict[str, Any], start_name: str) -> dict[str, Any]:
     """Card fields of an aligner trained from aligner ``start_name`` (whose card's ``training`` is
     ``start``): the start's name and the steps and minutes of the whole chain, so that a cost read
     from the card counts every stage even where the start's own card was overwritten."""
-    steps = int(start.get("total_steps", start.get("steps", 0))) + int(own["steps"])
-    minutes = float(start.get("total_minutes", start.get("train_minutes", 0.0))) + float(own["train_minutes"])
-    return {"init_from": start_name, "total_steps": steps, "total_minutes": round(minutes, 1)}
+    steps, minutes = _chain_totals(start)
+    return {"init_from": start_name, "total_steps": steps + int(own["steps"]),
+            "total_minutes": round(minutes + float(own["train_minutes"]), 1)}
 
 
 _TYPES: dict[str, type] = {"name": str, "method": str, "sender": str, "sender_weights_sha256": str, "receiver": str,
