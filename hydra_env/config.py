@@ -246,6 +246,11 @@ class EnvConfig:
     cache_mb: float = 1024.0
     """Most megabytes (MiB) the message cache holds beyond its newest entry, a finite number >= 0
     (the other bound, with ``cache_entries``)."""
+    message_store: str | None = None
+    """A message store (a folder built by ``hydra-env cache build``): the action-independent
+    products of each frame (detector messages, local decodings, hit counts) are read from it by memory
+    map, and computed as without it where it holds none; ``None`` (default): computed. Same values
+    either way (tested)."""
     zoo_dir: str | None = None
     """Overrides the model zoo folder (a path, str or PathLike); ``None`` (default): ``$HYDRA_ENV_ZOO``
     if set, else the shipped zoo."""
@@ -309,6 +314,9 @@ class EnvConfig:
         check_field(isinstance(self.churn, ChurnConfig), c, "churn", self.churn, "a ChurnConfig")
         check_field(is_model_name(self.ego_model), c,
                     "ego_model", self.ego_model, "a zoo model name")
+        check_field(self.message_store is None or (isinstance(self.message_store, (str, os.PathLike))
+                                                   and str(self.message_store) != ""), c, "message_store",
+                    self.message_store, "a folder path (str or PathLike) or None")
         check_field(self.zoo_dir is None or isinstance(self.zoo_dir, (str, os.PathLike)), c, "zoo_dir", self.zoo_dir,
                     "a folder path (str or PathLike) or None")
         for name in ("stage2_merge", "stage1_box_merge"):

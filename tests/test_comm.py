@@ -62,6 +62,7 @@ def test_encoded_lengths_equal_the_computed_sizes(codec) -> None:
     kept = int((confidence > codec.threshold).sum()) if isinstance(codec, Sparse) else None
     assert len(data) == message_bytes(5, codec, shape, kept)
     assert codec.roundtrip(features, confidence)[1] == codec.payload_bytes(shape, kept)
+    assert codec.size_of(shape, confidence) == len(codec.encode(features, confidence))  # priced, never encoded
 
 
 # -- round trips --------------------------------------------------------------------------------

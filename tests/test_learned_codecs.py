@@ -67,7 +67,7 @@ def test_shipped_weights_round_trip_bit_for_bit(model: str, spec: str) -> None:
     x = _map(SHAPES[model], seed=len(spec))
     payload = codec.encode(x)
     decoded, size = codec.roundtrip(x)
-    assert size == len(payload) == codec.payload_bytes(SHAPES[model])
+    assert size == len(payload) == codec.payload_bytes(SHAPES[model]) == codec.size_of(SHAPES[model])
     assert decoded.dtype == torch.float32 and decoded.shape == x.shape
     assert np.array_equal(codec.decode(payload, SHAPES[model]), decoded.numpy())
     assert (decoded >= 0).all() if spec.startswith("learned") else True

@@ -94,6 +94,12 @@ class Codec:
         """Bytes of the payload of a map of ``shape`` (``kept``: cells sent, for :class:`Sparse`)."""
         raise NotImplementedError
 
+    def size_of(self, shape: Shape, confidence: np.ndarray | None = None) -> int:
+        """Bytes of the payload of a map of ``shape`` sent with ``confidence``, without encoding it
+        (what a link prices: equal to :meth:`roundtrip`'s size, tested); only :class:`Sparse` reads
+        ``confidence``."""
+        return self.payload_bytes(shape)
+
     def encode(self, features: torch.Tensor | np.ndarray, confidence: np.ndarray | None = None) -> bytes:
         """The payload of ``features`` (``confidence``: ``(H, W)``, for :class:`Sparse`)."""
         raise NotImplementedError
@@ -254,6 +260,10 @@ class Sparse(Codec):
         if conf.shape != (h, w):
             raise CodecError(f"sparse: confidence of shape {conf.shape} does not match the map's grid {(h, w)}")
         return conf > self.threshold
+
+    def size_of(self, shape: Shape, confidence: np.ndarray | None = None) -> int:
+        """The payload's bytes: the cells ``confidence`` keeps (:meth:`mask`), counted, not encoded."""
+        return self.payload_bytes(shape, int(np.count_nonzero(self.mask(confidence, shape))))
 
     def encode(self, features: torch.Tensor | np.ndarray, confidence: np.ndarray | None = None) -> bytes:
         x = _as_array(features)

@@ -74,14 +74,16 @@ class MessageCache:
 
     def __init__(self, source: FrameSource, ego_model: str = "pp-d0-s0", cache_entries: int = 4096,
                  zoo_dir: str | None = None, score_threshold: float = 0.1, cache_mb: float | None = 1024.0,
-                 heap_slack: int | None = HEAP_SLACK, aligners: Sequence[str] = ()) -> None:
+                 heap_slack: int | None = HEAP_SLACK, aligners: Sequence[str] = (), store: str | None = None) -> None:
         self.source = source
         self.zoo_dir = zoo_dir
         self.score_threshold = score_threshold
         self.collaborative = zoo.load_collaborative(ego_model, zoo_dir)
         self.ego_info: ModelInfo = self.collaborative.info
         self._models: dict[str, Detector] = {ego_model: self.collaborative.detector}
+        self.aligner_names = tuple(aligners)
         self.aligners = _load_aligners(aligners, ego_model, zoo_dir)
+        self.store_path = store  # a message store (EnvConfig.message_store): read before computing
         self.heap_trimmer = HeapTrimmer(heap_slack)
         self.cache = LRUCache(cache_entries, None if cache_mb is None else int(cache_mb * 2**20),
                               offheap_min_bytes=OFFHEAP_MIN_BYTES, on_miss=self._after_miss)
@@ -171,15 +173,28 @@ class MessageCache:
         map, whose sparse cells its own head's confidence picks (Where2comm)."""
         def compute() -> tuple[torch.Tensor, int]:
             if model in self.aligners:
-                if codec.needs_confidence:
-                    raise ValueError(f"feature codec {codec.name!r} needs the sender's own grid: not available for "
-                                     f"{model!r}, which sends through an aligner (EnvConfig.feature_aligners)")
+                _refuse_confidence(codec, model)
                 return codec.roundtrip(self.adapted(sequence, index, agent_index, model, domain))
             msg = self.message(sequence, index, agent_index, model, domain)
             conf = self.confidence(sequence, index, agent_index, model, domain) if codec.needs_confidence else None
             return codec.roundtrip(msg.features, conf)
 
         return self.cache.get(("sent", sequence, index, agent_index, model, domain, codec), compute)
+
+    def payload_bytes(self, sequence: int, index: int, agent_index: int, model: str, domain: str,
+                      codec: Codec) -> int:
+        """Bytes of the payload :meth:`sent` would give, counted without encoding the map (what the
+        links and the route sizes of the observations price; an aligned sender's map is the ego's grid)."""
+        def compute() -> int:
+            if model in self.aligners:
+                _refuse_confidence(codec, model)
+                ego = self.ego_info
+                return codec.size_of((ego.feature_channels, ego.feature_grid.ny, ego.feature_grid.nx))
+            msg = self.message(sequence, index, agent_index, model, domain)
+            conf = self.confidence(sequence, index, agent_index, model, domain) if codec.needs_confidence else None
+            return codec.size_of(tuple(msg.features.shape), conf)  # type: ignore[arg-type]
+
+        return self.cache.get(("payload_bytes", sequence, index, agent_index, model, domain, codec), compute)
 
     @torch.no_grad()
     def adapted(self, sequence: int, index: int, agent_index: int, model: str, domain: str,
@@ -243,6 +258,13 @@ class MessageCache:
         if codecs is not None:
             key += (codecs,)
         return self.stage1_cache.get(key, fuse)
+
+
+def _refuse_confidence(codec: Codec, model: str) -> None:
+    """``ValueError`` if ``codec`` needs the sender's own grid, which an aligned sender does not send."""
+    if codec.needs_confidence:
+        raise ValueError(f"feature codec {codec.name!r} needs the sender's own grid: not available for "
+                         f"{model!r}, which sends through an aligner (EnvConfig.feature_aligners)")
 
 
 def _load_aligners(names: Sequence[str], ego_model: str, zoo_dir: str | None) -> dict[str, torch.nn.Module]:

@@ -188,7 +188,7 @@ class HydraParallelEnv(ParallelEnv):
                 "render_fps": 10}
 
     def __init__(self, config: EnvConfig | None = None, source: FrameSource | None = None,
-                 render_mode: str | None = None, seed: int | None = None) -> None:
+                 render_mode: str | None = None, seed: int | None = None, messages: MessageCache | None = None) -> None:
         tune_allocator()  # the detectors' speed-up (hydra_env/runtime.py); once per process
         _check_arguments(config, source, render_mode, seed)
         self.config = config if config is not None else EnvConfig()
@@ -196,9 +196,11 @@ class HydraParallelEnv(ParallelEnv):
         self.source = source if source is not None else SyntheticDataset(self.config.dataset)
         if source is not None:
             _check_source_sizes(self.config, source)
-        self.messages = MessageCache(self.source, self.config.ego_model, self.config.cache_entries,
-                                     self.config.zoo_dir, self.config.score_threshold, self.config.cache_mb,
-                                     aligners=self.config.feature_aligners)
+        self.messages = messages if messages is not None else MessageCache(
+            self.source, self.config.ego_model, self.config.cache_entries, self.config.zoo_dir,
+            self.config.score_threshold, self.config.cache_mb, aligners=self.config.feature_aligners,
+            store=self.config.message_store)
+        _check_shared_messages(self.messages, self.config, self.source)
         ego = self.messages.ego_info
         self.ego_domain = ego.domain
         self._check_domains()  # also fails now on an unknown model
@@ -514,7 +516,7 @@ class HydraParallelEnv(ParallelEnv):
             return message_size(route, message)
         model = self.churn.live[agent].model
         if codec is not None:
-            payload = self.messages.sent(self._sequence, self.frame_index, *self._member(agent, frame), codec)[1]
+            payload = self.messages.payload_bytes(self._sequence, self.frame_index, *self._member(agent, frame), codec)
         elif model in self.messages.aligners:
             ego = self.messages.ego_info
             payload = Dense().payload_bytes((ego.feature_channels, ego.feature_grid.ny, ego.feature_grid.nx))
@@ -738,6 +740,18 @@ def _check_arguments(config: Any, source: Any, render_mode: Any, seed: Any) -> N
     problem = seed_error("HydraParallelEnv: seed", seed)
     if problem:
         raise ValueError(problem)
+
+
+def _check_shared_messages(messages: MessageCache, config: EnvConfig, source: FrameSource) -> None:
+    """``ValueError`` unless a message cache handed in (``messages=``, shared by envs that play the same
+    frames: the bench's policies) computes exactly what this env's own would: same source, ego model,
+    zoo, score threshold and aligners."""
+    mine = (source, config.ego_model, config.zoo_dir, config.score_threshold, tuple(config.feature_aligners))
+    theirs = (messages.source, messages.ego_info.name, messages.zoo_dir, messages.score_threshold,
+              messages.aligner_names)
+    for name, a, b in zip(("source", "ego_model", "zoo_dir", "score_threshold", "feature_aligners"), mine, theirs):
+        if a is not b and a != b:
+            raise ValueError(f"HydraParallelEnv: the shared message cache has {name} {b!r}, this env {a!r}")
 
 
 def _check_source_sizes(config: EnvConfig, source: FrameSource) -> None:
