@@ -80,12 +80,14 @@ def parallel_env(preset: str = "latent", pose_noise: float = 0.0, seed: int | No
 
 
 def _register_gymnasium() -> None:
-    """Make ``gymnasium.make("hydra_env/CentralRouter-v0", ...)`` work after ``import hydra_env``
-    (the entry point is a string: nothing heavy is imported until the env is made)."""
+    """Make ``gymnasium.make("hydra_env/CentralRouter-v0", ...)`` and ``gymnasium.make_vec(...)`` work
+    after ``import hydra_env`` (entry points are strings: nothing heavy is imported until the env is
+    made; the vector entry point is :class:`hydra_env.env.vector.CentralRouterVectorEnv`)."""
     import gymnasium
 
     if "hydra_env/CentralRouter-v0" not in gymnasium.registry:
-        gymnasium.register(id="hydra_env/CentralRouter-v0", entry_point="hydra_env.env.central:CentralRouterEnv")
+        gymnasium.register(id="hydra_env/CentralRouter-v0", entry_point="hydra_env.env.central:CentralRouterEnv",
+                           vector_entry_point="hydra_env.env.vector:CentralRouterVectorEnv")
 
 
 _register_gymnasium()
