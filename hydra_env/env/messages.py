@@ -14,6 +14,13 @@ ego; :meth:`hydra_env.data.frame.Frame.agent_index` maps a world id to it).
 Cached arrays of ``OFFHEAP_MIN_BYTES`` or more get a memory map of their own, so that evicting a
 feature map returns its pages to the OS instead of leaving a hole in the malloc heap, which made a
 churn soak's RSS 2.0 GB and growing for ``cache_mb=1024`` (see docs/benchmarks.md).
+
+With a message store (``store=``, :mod:`hydra_env.env.message_store`, built by
+:mod:`hydra_env.env.store_build` through this class's own methods), messages, local decodings,
+confidences and hit counts are read from it first: maps as zero-copy views of its memory-mapped
+files, outside the LRU (the page cache holds them). What it lacks is computed as without it, and
+counted in ``store.stats``; the values are the same either way, bit for bit. A store built for other
+settings (:meth:`MessageCache.fingerprint`, each model's card digest) is refused on construction.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from hydra_env.comm.codecs import Codec, Dense
 from hydra_env.core.detections import Detections
 from hydra_env.data.frame import Frame, FrameSource, count_hits
 from hydra_env.env.cache import LRUCache
+from hydra_env.env.message_store import MessageStore, StoreFingerprint, source_fingerprint
 from hydra_env.env.types import EGO_INDEX, Message
 from hydra_env.perception import zoo
 from hydra_env.perception.adapt import adapt_to
@@ -69,7 +77,9 @@ class MessageCache:
     the RSS beyond the caches' bytes has grown by ``heap_slack`` since its last trim (None: never;
     see :mod:`hydra_env.runtime`). ``aligners`` names zoo aligners trained for ``ego_model``: a
     message of an aligner's sender model is aligned by it (for stage 1 and the local decoding)
-    instead of adapted; an aligner with its own encoder encodes the agent's scan itself.
+    instead of adapted; an aligner with its own encoder encodes the agent's scan itself. ``store``: a
+    message store folder read before computing (module docstring); ``MessageStoreMismatch`` if it
+    was built for other settings, ``MessageStoreError`` if it is no store or is corrupt.
     """
 
     def __init__(self, source: FrameSource, ego_model: str = "pp-d0-s0", cache_entries: int = 4096,
@@ -84,11 +94,32 @@ class MessageCache:
         self.aligner_names = tuple(aligners)
         self.aligners = _load_aligners(aligners, ego_model, zoo_dir)
         self.store_path = store  # a message store (EnvConfig.message_store): read before computing
+        self._infos: dict[str, ModelInfo] = {}
         self.heap_trimmer = HeapTrimmer(heap_slack)
         self.cache = LRUCache(cache_entries, None if cache_mb is None else int(cache_mb * 2**20),
                               offheap_min_bytes=OFFHEAP_MIN_BYTES, on_miss=self._after_miss)
         self.stage1_cache = LRUCache(min(cache_entries, STAGE1_ENTRIES), offheap_min_bytes=OFFHEAP_MIN_BYTES,
                                      on_miss=self._after_miss)
+        self.store: MessageStore | None = None
+        if store is not None:
+            self.store = MessageStore(store, self.fingerprint(), lambda name: zoo.card(name, zoo_dir).sha256)
+
+    def fingerprint(self) -> StoreFingerprint:
+        """What a message store must have been built for to serve this cache: the frame source, the ego
+        model and its card digest, ``score_threshold``, the crop grid and the aligners (by card digest)."""
+        from dataclasses import asdict
+
+        from hydra_env.perception.aligner_zoo import aligner_card
+
+        ego = self.ego_info.name
+        return StoreFingerprint(
+            source=source_fingerprint(self.source), ego_model=ego, ego_sha256=zoo.card(ego, self.zoo_dir).sha256,
+            score_threshold=self.score_threshold, crop_grid=asdict(self.ego_info.feature_grid),
+            aligners=tuple((n, aligner_card(n, self.zoo_dir).sha256) for n in self.aligner_names))
+
+    def _stored_frame(self, sequence: int, index: int) -> bool:
+        """Whether the store holds frame ``(sequence, index)`` (its truth checked against the env's once)."""
+        return self.store is not None and self.store.check_frame(sequence, index, self.frame(sequence, index))
 
     def _after_miss(self) -> None:
         """Trim the heap if the memory outside both caches has crept up (see ``heap_trimmer``)."""
@@ -105,7 +136,9 @@ class MessageCache:
         """Metadata of zoo model ``name`` (from its card: the weights need not be loaded)."""
         if name in self._models:
             return self._models[name].info
-        return zoo.card(name, self.zoo_dir).info
+        if name not in self._infos:
+            self._infos[name] = zoo.card(name, self.zoo_dir).info
+        return self._infos[name]
 
     # -- per frame --------------------------------------------------------------------------
     def frame(self, sequence: int, index: int) -> Frame:
@@ -131,6 +164,11 @@ class MessageCache:
 
     def hit_counts(self, sequence: int, index: int, agent_index: int, domain: str) -> np.ndarray:
         """``(N,)`` points of the scan on each object of the frame (object order of the frame)."""
+        if self._stored_frame(sequence, index):
+            stored = self.store.hit_counts(sequence, index, agent_index, domain)  # type: ignore[union-attr]
+            self.store.stats.count("hits", stored is not None)  # type: ignore[union-attr]
+            if stored is not None:
+                return stored
         return self.scan(sequence, index, agent_index, domain).hit_counts
 
     @torch.no_grad()
@@ -141,6 +179,11 @@ class MessageCache:
             features = det.encode(self.points(sequence, index, agent_index, domain))
             return Message(features, det.decode(features, self.score_threshold), det.info)
 
+        if self._stored_frame(sequence, index):
+            stored = self.store.message(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
+            self.store.stats.count("message", stored is not None)  # type: ignore[union-attr]
+            if stored is not None:
+                return Message(stored[0], stored[1], self.model_info(model))
         return self.cache.get(("message", sequence, index, agent_index, model, domain), compute)
 
     @torch.no_grad()
@@ -154,6 +197,11 @@ class MessageCache:
             msg = self.message(sequence, index, agent_index, model, domain)
             return self.collaborative.local_decode(msg.features, msg.info, self.score_threshold)
 
+        if self._stored_frame(sequence, index):
+            stored = self.store.local_decoding(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
+            self.store.stats.count("local", stored is not None)  # type: ignore[union-attr]
+            if stored is not None:
+                return stored
         return self.cache.get(("local", sequence, index, agent_index, model, domain), compute)
 
     @torch.no_grad()
@@ -163,6 +211,11 @@ class MessageCache:
             msg = self.message(sequence, index, agent_index, model, domain)
             return self.model(model).confidence(msg.features)
 
+        if self._stored_frame(sequence, index):
+            stored = self.store.confidence(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
+            self.store.stats.count("confidence", stored is not None)  # type: ignore[union-attr]
+            if stored is not None:
+                return stored
         return self.cache.get(("confidence", sequence, index, agent_index, model, domain), compute)
 
     @torch.no_grad()
