@@ -385,6 +385,15 @@ class HydraParallelEnv(ParallelEnv):
         self.pose_filters.clear()
 
     # -- step -------------------------------------------------------------------------------
+    def check_actions(self, actions: Mapping[str, Any]) -> None:
+        """Raise what :meth:`step` would raise for ``actions``, changing nothing (a batch of envs checks
+        every env's actions before stepping any: :mod:`hydra_env.env.parallel_vector`)."""
+        if not self._was_reset:
+            raise RuntimeError("step() called before the first reset(); call reset() first")
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset()")
+        self._parse_actions(actions)
+
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Act on the frame last observed, score it and observe the next one (module docstring)."""
         if not self._was_reset:

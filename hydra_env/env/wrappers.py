@@ -152,6 +152,14 @@ class FixedSlots(ParallelEnv):
         self._was_reset = True
         return self._slot_obs(obs, state), self._slot_infos(infos, state, None)
 
+    def check_actions(self, actions: Mapping[str, Any]) -> None:
+        """Raise what :meth:`step` would raise for ``actions``, changing nothing."""
+        if not self._was_reset:
+            raise RuntimeError("step() called before the first reset(); call reset() first")
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset()")
+        self.env.check_actions(self._underlying_actions(actions))
+
     def step(self, actions: Mapping[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self._was_reset:
             raise RuntimeError("step() called before the first reset(); call reset() first")
