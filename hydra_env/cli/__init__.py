@@ -1,7 +1,7 @@
 """The ``hydra-env`` command: datasets and frames, detector training and the zoo, the benchmark.
 
 One module per command group registers its subcommands (:mod:`.data`, :mod:`.train`,
-:mod:`.baselines`, :mod:`.bench`, :mod:`.zoo`; shared help formatting and argument types in
+:mod:`.baselines`, :mod:`.bench`, :mod:`.zoo`, :mod:`.cache`; shared help formatting and argument types in
 :mod:`.help`). Each subcommand lives in a small ``_cmd_*`` function; heavy imports happen inside
 them, and the group modules are imported by :func:`build_parser`, so that ``hydra-env --help``
 stays instant and importing :mod:`hydra_env.cli.help` stays light.
@@ -22,7 +22,7 @@ __all__ = ["build_parser", "main"]
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``hydra-env`` (exposed for tests and docs)."""
-    from hydra_env.cli import baselines, bench, data, train, zoo
+    from hydra_env.cli import baselines, bench, cache, data, train, zoo
 
     parser = argparse.ArgumentParser(
         prog="hydra-env",
@@ -43,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     baselines.add_commands(sub)  # train-aligner, train-e2e, train-baselines
     bench.add_commands(sub)
     zoo.add_commands(sub)  # eval-zoo, zoo
+    cache.add_commands(sub)  # cache build | info | verify
     return parser
 
 
