@@ -126,3 +126,4 @@ def test_async_equals_sync() -> None:
     finally:
         sync.close()
         spawned.close()
+

@@ -193,6 +193,11 @@ class HydraParallelEnv(ParallelEnv):
         _check_arguments(config, source, render_mode, seed)
         self.config = config if config is not None else EnvConfig()
         self.render_mode = render_mode
+        if source is None and messages is not None:  # the shared cache's frames, if they are the config's world
+            if isinstance(messages.source, SyntheticDataset) and messages.source.config != self.config.dataset:
+                raise ValueError("HydraParallelEnv: the shared message cache generates another world than "
+                                 "EnvConfig.dataset (pass the same DatasetConfig, or source=)")
+            source = messages.source
         self.source = source if source is not None else SyntheticDataset(self.config.dataset)
         if source is not None:
             _check_source_sizes(self.config, source)
@@ -754,11 +759,13 @@ def _check_arguments(config: Any, source: Any, render_mode: Any, seed: Any) -> N
 def _check_shared_messages(messages: MessageCache, config: EnvConfig, source: FrameSource) -> None:
     """``ValueError`` unless a message cache handed in (``messages=``, shared by envs that play the same
     frames: the bench's policies) computes exactly what this env's own would: same source, ego model,
-    zoo, score threshold and aligners."""
-    mine = (source, config.ego_model, config.zoo_dir, config.score_threshold, tuple(config.feature_aligners))
+    zoo, score threshold, aligners and message store."""
+    mine = (source, config.ego_model, config.zoo_dir, config.score_threshold, tuple(config.feature_aligners),
+            config.message_store)
     theirs = (messages.source, messages.ego_info.name, messages.zoo_dir, messages.score_threshold,
-              messages.aligner_names)
-    for name, a, b in zip(("source", "ego_model", "zoo_dir", "score_threshold", "feature_aligners"), mine, theirs):
+              messages.aligner_names, messages.store_path)
+    names = ("source", "ego_model", "zoo_dir", "score_threshold", "feature_aligners", "message_store")
+    for name, a, b in zip(names, mine, theirs):
         if a is not b and a != b:
             raise ValueError(f"HydraParallelEnv: the shared message cache has {name} {b!r}, this env {a!r}")
 
