@@ -84,6 +84,8 @@ class TrainRouterArgs:
     link_bandwidth_mbps: float = 27.0  # the link's bandwidth_mbps
     receive_budget_bytes: int = 0  # the ego's receive budget per frame in bytes (0: none)
     comm_cost: float = 0.0  # lambda: reward = AP - comm_cost x Mbit received (needs a link)
+    vector: str = "hydra"  # "hydra": hydra_env's CentralRouterVectorEnv under SB3 (policies/sb3_vector.py); "sb3": SB3's own SubprocVecEnv / DummyVecEnv (the same transitions, tested)
+    message_store: str = ""  # a message store of the training world (hydra-env cache build; "": none, computed)
     save_every: int = 2048  # env steps between checkpoint + resume-file writes (0: only at the end)
     resume: bool = False  # continue from <log>/resume.zip (written every save_every steps)
 
@@ -93,7 +95,8 @@ def _env_config(args: TrainRouterArgs, noise: float, preset: str | None = None) 
     from hydra_env.data import DatasetConfig
 
     preset = args.preset if preset is None else preset
-    cfg = make_config(preset, noise, cache_mb=args.cache_mb,
+    store = {"message_store": args.message_store} if args.message_store else {}
+    cfg = make_config(preset, noise, cache_mb=args.cache_mb, **store,
                       dataset=DatasetConfig(seed=args.data_seed, num_sequences=args.num_sequences,
                                             num_frames=args.num_frames, domains=("d0", "d1", "d2")),
                       **_comm_overrides(args))
@@ -182,6 +185,30 @@ class _Progress(BaseCallback):
         self.bar.close()
 
 
+def _training_vec_env(args: TrainRouterArgs) -> Any:
+    """The SB3 vector env of ``args.n_envs`` training envs: hydra_env's vector env (subprocesses when
+    ``subproc``) under :class:`policies.sb3_vector.SB3VectorEnv` and ``VecMonitor``, or SB3's own."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+
+    if args.vector == "sb3":
+        factories = [make_router_env(args, i) for i in range(args.n_envs)]
+        return SubprocVecEnv(factories, start_method="spawn") if args.subproc and args.n_envs > 1 else DummyVecEnv(factories)
+    if args.vector != "hydra":
+        raise ValueError(f"vector must be 'hydra' or 'sb3'; got {args.vector!r}")
+    from hydra_env.env.vector import CentralRouterVectorEnv
+    from policies.sb3_vector import SB3VectorEnv
+
+    per_env = []
+    for rank in range(args.n_envs):
+        noise = args.pose_noises[rank % len(args.pose_noises)]
+        preset = args.presets[rank % len(args.presets)] if args.presets else args.preset
+        per_env.append({"slots": args.slots, "smoothing": args.smoothing, "config": _env_config(args, noise, preset)})
+    mode = "async" if args.subproc and args.n_envs > 1 else "sync"
+    inner = CentralRouterVectorEnv(args.n_envs, mode=mode, autoreset_mode="SameStep", env_kwargs=per_env,
+                                   threads=args.threads)
+    return VecMonitor(SB3VectorEnv(inner))
+
+
 def resume_path(args: TrainRouterArgs) -> Path:
     """The SB3 resume file of a run (``<log>/resume.zip``)."""
     return Path(args.log if args.log is not None else f"{args.out}-logs") / "resume.zip"
@@ -194,11 +221,9 @@ def train_router(args: TrainRouterArgs, save: Callable[[Any, dict[str, Any]], No
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     torch.set_num_threads(args.threads)
-    factories = [make_router_env(args, i) for i in range(args.n_envs)]
-    vec = SubprocVecEnv(factories, start_method="spawn") if args.subproc and args.n_envs > 1 else DummyVecEnv(factories)
+    vec = _training_vec_env(args)
     vec.seed(args.seed)
     log_dir = args.log if args.log is not None else f"{args.out}-logs"
     resume = resume_path(args)
@@ -314,6 +339,8 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument(flag, type=kind, nargs="*", default=default, help=help_)
         elif f.name == "log":
             p.add_argument(flag, default=default, help=help_)
+        elif f.name == "vector":
+            p.add_argument(flag, choices=("hydra", "sb3"), default=default, help=help_)
         else:
             p.add_argument(flag, type=type(default), default=default, help=help_)
     return p
