@@ -20,7 +20,7 @@ from hydra_env.comm.codecs import codec_from_spec
 from hydra_env.comm.link import GilbertElliott, LinkConfig
 from hydra_env.core.checks import check_field, is_finite_real, is_int, is_real, show
 from hydra_env.core.classes import CLASS_NAMES
-from hydra_env.core.names import MERGE_OPERATORS, is_model_name
+from hydra_env.core.names import MERGE_OPERATORS, is_device_name, is_model_name
 from hydra_env.data.synthetic import DatasetConfig
 
 __all__ = ["AgentSpec", "ChurnConfig", "EnvConfig", "GilbertElliott", "LinkConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
@@ -246,6 +246,10 @@ class EnvConfig:
     cache_mb: float = 1024.0
     """Most megabytes (MiB) the message cache holds beyond its newest entry, a finite number >= 0
     (the other bound, with ``cache_entries``)."""
+    device: str = "cpu"
+    """Where the models run: ``"cpu"`` (default), ``"cuda"`` or ``"cuda:N"``. Checked when the env is
+    built: a CUDA device torch cannot use is refused with what torch reports, and so are models that
+    run on the CPU only (SECOND, VoxelNet); nothing falls back to the CPU unnoticed."""
     message_store: str | None = None
     """A message store (a folder built by ``hydra-env cache build``): the action-independent
     products of each frame (detector messages, local decodings, hit counts) are read from it by memory
@@ -314,6 +318,7 @@ class EnvConfig:
         check_field(isinstance(self.churn, ChurnConfig), c, "churn", self.churn, "a ChurnConfig")
         check_field(is_model_name(self.ego_model), c,
                     "ego_model", self.ego_model, "a zoo model name")
+        check_field(is_device_name(self.device), c, "device", self.device, "'cpu', 'cuda' or 'cuda:N'")
         check_field(self.message_store is None or (isinstance(self.message_store, (str, os.PathLike))
                                                    and str(self.message_store) != ""), c, "message_store",
                     self.message_store, "a folder path (str or PathLike) or None")

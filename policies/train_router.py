@@ -86,6 +86,7 @@ class TrainRouterArgs:
     comm_cost: float = 0.0  # lambda: reward = AP - comm_cost x Mbit received (needs a link)
     vector: str = "hydra"  # "hydra": hydra_env's CentralRouterVectorEnv under SB3 (policies/sb3_vector.py); "sb3": SB3's own SubprocVecEnv / DummyVecEnv (the same transitions, tested)
     message_store: str = ""  # a message store of the training world (hydra-env cache build; "": none, computed)
+    device: str = "cpu"  # where the envs' models run (EnvConfig.device: cpu, cuda, cuda:N; PPO's small MLP stays on the CPU)
     save_every: int = 2048  # env steps between checkpoint + resume-file writes (0: only at the end)
     resume: bool = False  # continue from <log>/resume.zip (written every save_every steps)
 
@@ -96,7 +97,7 @@ def _env_config(args: TrainRouterArgs, noise: float, preset: str | None = None) 
 
     preset = args.preset if preset is None else preset
     store = {"message_store": args.message_store} if args.message_store else {}
-    cfg = make_config(preset, noise, cache_mb=args.cache_mb, **store,
+    cfg = make_config(preset, noise, cache_mb=args.cache_mb, device=args.device, **store,
                       dataset=DatasetConfig(seed=args.data_seed, num_sequences=args.num_sequences,
                                             num_frames=args.num_frames, domains=("d0", "d1", "d2")),
                       **_comm_overrides(args))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["MERGE_OPERATORS", "MODEL_NAME_PATTERN", "is_model_name"]
+__all__ = ["DEVICE_PATTERN", "MERGE_OPERATORS", "MODEL_NAME_PATTERN", "is_device_name", "is_model_name"]
 
 MERGE_OPERATORS: tuple[str, ...] = ("nms", "anchor", "calibrated", "wbf")
 """Stage-2 merge operators (:func:`hydra_env.collab.merge.merge_detections`, ``EnvConfig.stage2_merge``
@@ -25,3 +25,13 @@ _MODEL_NAME = re.compile(MODEL_NAME_PATTERN)
 def is_model_name(value: object) -> bool:
     """Whether ``value`` is a str matching :data:`MODEL_NAME_PATTERN` in full."""
     return isinstance(value, str) and _MODEL_NAME.fullmatch(value) is not None
+
+
+DEVICE_PATTERN = r"cpu|cuda(:[0-9]{1,3})?"
+"""A torch device the env accepts (``EnvConfig.device``): the CPU or a CUDA device, by index or not."""
+
+
+def is_device_name(value: object) -> bool:
+    """Whether ``value`` is a str matching :data:`DEVICE_PATTERN` in full (availability is checked when
+    the env is built: :func:`hydra_env.perception.device.resolve_device`)."""
+    return isinstance(value, str) and re.fullmatch(DEVICE_PATTERN, value) is not None

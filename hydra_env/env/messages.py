@@ -40,6 +40,7 @@ from hydra_env.env.types import EGO_INDEX, Message
 from hydra_env.perception import zoo
 from hydra_env.perception.adapt import adapt_to
 from hydra_env.perception.detector import Detector
+from hydra_env.perception.device import check_on_device, resolve_device
 from hydra_env.perception.grid import base_frame_points, crop_to_range
 from hydra_env.perception.types import ModelInfo
 from hydra_env.runtime import HEAP_SLACK, HeapTrimmer
@@ -84,15 +85,17 @@ class MessageCache:
 
     def __init__(self, source: FrameSource, ego_model: str = "pp-d0-s0", cache_entries: int = 4096,
                  zoo_dir: str | None = None, score_threshold: float = 0.1, cache_mb: float | None = 1024.0,
-                 heap_slack: int | None = HEAP_SLACK, aligners: Sequence[str] = (), store: str | None = None) -> None:
+                 heap_slack: int | None = HEAP_SLACK, aligners: Sequence[str] = (), store: str | None = None,
+                 device: str = "cpu") -> None:
         self.source = source
         self.zoo_dir = zoo_dir
         self.score_threshold = score_threshold
-        self.collaborative = zoo.load_collaborative(ego_model, zoo_dir)
+        self.device = resolve_device(device)  # refuses a CUDA device torch cannot use, before any model loads
+        self.collaborative = zoo.load_collaborative(ego_model, zoo_dir).to(self.device)
         self.ego_info: ModelInfo = self.collaborative.info
         self._models: dict[str, Detector] = {ego_model: self.collaborative.detector}
         self.aligner_names = tuple(aligners)
-        self.aligners = _load_aligners(aligners, ego_model, zoo_dir)
+        self.aligners = {k: a.to(self.device) for k, a in _load_aligners(aligners, ego_model, zoo_dir).items()}
         self.store_path = store  # a message store (EnvConfig.message_store): read before computing
         self._infos: dict[str, ModelInfo] = {}
         self.heap_trimmer = HeapTrimmer(heap_slack)
@@ -129,7 +132,8 @@ class MessageCache:
     def model(self, name: str) -> Detector:
         """The zoo detector ``name`` (loaded once)."""
         if name not in self._models:
-            self._models[name] = zoo.load(name, self.zoo_dir)
+            check_on_device(self.model_info(name).arch, name, self.device)
+            self._models[name] = zoo.load(name, self.zoo_dir).to(self.device)
         return self._models[name]
 
     def model_info(self, name: str) -> ModelInfo:

@@ -148,6 +148,7 @@ from hydra_env.env.state import GlobalState
 from hydra_env.env.types import EGO, EGO_INDEX, Alignment, Collaborator, Message, Route
 from hydra_env.geometry.transforms import se2_relative, wrap_angle
 from hydra_env.metrics import DetectionAccumulator
+from hydra_env.perception.device import check_on_device
 from hydra_env.runtime import tune_allocator
 
 __all__ = ["RESET_OPTIONS", "HydraParallelEnv", "StepResult"]
@@ -204,7 +205,7 @@ class HydraParallelEnv(ParallelEnv):
         self.messages = messages if messages is not None else MessageCache(
             self.source, self.config.ego_model, self.config.cache_entries, self.config.zoo_dir,
             self.config.score_threshold, self.config.cache_mb, aligners=self.config.feature_aligners,
-            store=self.config.message_store)
+            store=self.config.message_store, device=self.config.device)
         _check_shared_messages(self.messages, self.config, self.source)
         ego = self.messages.ego_info
         self.ego_domain = ego.domain
@@ -259,6 +260,8 @@ class HydraParallelEnv(ParallelEnv):
                 if domain not in available:
                     how = "its AgentSpec.domain" if spec.domain else "its model's default domain"
                     needs.append((f"{where} {spec.model!r} ({how})", domain))
+        for spec in (*churn.initial, *churn.mix):  # a CPU-only model is refused now, not when it first joins
+            check_on_device(self.messages.model_info(spec.model).arch, spec.model, self.messages.device)
         if needs:
             listed = "; ".join(f"{who} runs on {domain!r}" for who, domain in needs)
             wanted = tuple(dict.fromkeys((*available, *(domain for _, domain in needs))))
@@ -655,7 +658,7 @@ class HydraParallelEnv(ParallelEnv):
         if cfg.observe_route_bytes:
             o["route_bytes"] = sizes
         if cfg.observe_features:  # a read-only view of the cache here; what step/reset return is a copy
-            o["features"] = _read_only(m.adapted(s, t, *member).numpy().astype(np.float32, copy=False))
+            o["features"] = _read_only(m.adapted(s, t, *member).cpu().numpy().astype(np.float32, copy=False))
         return o
 
     def _route_bytes(self, agent: str, frame: Frame) -> np.ndarray:
@@ -761,10 +764,10 @@ def _check_shared_messages(messages: MessageCache, config: EnvConfig, source: Fr
     frames: the bench's policies) computes exactly what this env's own would: same source, ego model,
     zoo, score threshold, aligners and message store."""
     mine = (source, config.ego_model, config.zoo_dir, config.score_threshold, tuple(config.feature_aligners),
-            config.message_store)
+            config.message_store, config.device)
     theirs = (messages.source, messages.ego_info.name, messages.zoo_dir, messages.score_threshold,
-              messages.aligner_names, messages.store_path)
-    names = ("source", "ego_model", "zoo_dir", "score_threshold", "feature_aligners", "message_store")
+              messages.aligner_names, messages.store_path, str(messages.device))
+    names = ("source", "ego_model", "zoo_dir", "score_threshold", "feature_aligners", "message_store", "device")
     for name, a, b in zip(names, mine, theirs):
         if a is not b and a != b:
             raise ValueError(f"HydraParallelEnv: the shared message cache has {name} {b!r}, this env {a!r}")

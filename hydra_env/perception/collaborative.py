@@ -74,10 +74,11 @@ class CollaborativeModel(nn.Module):
             if len(f) > 1:
                 warped = warp_to_ego(f[1:], grid, poses)
                 stacks.append(torch.cat([f[:1], warped]))
-                masks.append(torch.cat([torch.ones(1, 1, grid.ny, grid.nx), warp_mask(grid, poses)]))
+                masks.append(torch.cat([torch.ones(1, 1, grid.ny, grid.nx, device=f.device),
+                                        warp_mask(grid, poses, device=f.device)]))
             else:
                 stacks.append(f)
-                masks.append(torch.ones(1, 1, grid.ny, grid.nx))
+                masks.append(torch.ones(1, 1, grid.ny, grid.nx, device=f.device))
         out = self.fusion(stacks, masks)
         return self.fused_head(out.fused), out.logits
 
@@ -95,7 +96,8 @@ class CollaborativeModel(nn.Module):
             if tuple(f.shape) != expected:
                 who = "ego" if i == 0 else f"collaborator {i - 1}"
                 raise ValueError(f"fuse: the {who} map must have shape {expected} (adapt it first); got {tuple(f.shape)}")
-        stack = torch.stack([ego_features, *collaborator_features])
+        device = self.detector.device  # maps come from caches, stores and codecs on the CPU
+        stack = torch.stack([m.to(device) for m in (ego_features, *collaborator_features)])
         outputs, _ = self.fused_outputs([stack], [poses])
         return decode_head(outputs[0], self.info.feature_grid, score_threshold)
 
@@ -108,5 +110,5 @@ class CollaborativeModel(nn.Module):
     def decode_alone(self, mapped: torch.Tensor, score_threshold: float = 0.1) -> Detections:
         """The collaborative path on one map already in the ego's shape (adapted or aligned), alone."""
         self.eval()
-        outputs, _ = self.fused_outputs([mapped[None]], [np.zeros((0, 3))])
+        outputs, _ = self.fused_outputs([mapped[None].to(self.detector.device)], [np.zeros((0, 3))])
         return decode_head(outputs[0], self.info.feature_grid, score_threshold)

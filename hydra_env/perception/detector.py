@@ -78,7 +78,14 @@ class Detector(nn.Module):
     def encode(self, points: np.ndarray | torch.Tensor) -> torch.Tensor:
         """The BEV feature map ``F`` ``(C, H, W)`` of one base-frame cloud ``(N, 4)``."""
         self.eval()
-        return self.encoder(to_point_tensors(points))[0]
+        device = self.device
+        clouds = to_point_tensors(points)
+        return self.encoder(clouds if device.type == "cpu" else [c.to(device) for c in clouds])[0]
+
+    @property
+    def device(self) -> torch.device:
+        """Where this model's weights are (``.to(device)`` moves them)."""
+        return next(self.head.parameters()).device
 
     @torch.no_grad()
     def decode(self, features: torch.Tensor, score_threshold: float = 0.1) -> Detections:
@@ -87,15 +94,15 @@ class Detector(nn.Module):
         expected = (self.info.feature_channels, self.info.feature_grid.ny, self.info.feature_grid.nx)
         if tuple(features.shape) != expected:
             raise ValueError(f"{self.info.name}: feature map must have shape {expected}; got {tuple(features.shape)}")
-        return decode_head(self.head(features[None])[0], self.info.feature_grid, score_threshold)
+        return decode_head(self.head(features[None].to(self.device))[0], self.info.feature_grid, score_threshold)
 
     @torch.no_grad()
     def confidence(self, features: torch.Tensor) -> np.ndarray:
         """``(H, W)`` float32: per cell, the head's highest class probability on this model's own map
         (Where2comm's confidence map, which its sparse codec thresholds)."""
         self.eval()
-        heat = self.head(features[None])[0, :NUM_CLASSES]
-        return torch.sigmoid(heat).amax(dim=0).numpy().astype(np.float32, copy=False)
+        heat = self.head(features[None].to(self.device))[0, :NUM_CLASSES]
+        return torch.sigmoid(heat).amax(dim=0).cpu().numpy().astype(np.float32, copy=False)
 
     def detect(self, points: np.ndarray | torch.Tensor, score_threshold: float = 0.1) -> Detections:
         """``decode(encode(points))``."""

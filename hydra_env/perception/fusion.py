@@ -312,9 +312,9 @@ class PyramidFusion(nn.Module):
                         counts: list[int]) -> torch.Tensor:
         """Residual output ``relu(ego + scale * D(fused - ego's pyramid))`` per sample; a sample with
         one agent gets its map back unchanged (no arithmetic on it at all)."""
-        first = torch.tensor([0, *counts[:-1]]).cumsum(0)
+        first = torch.tensor([0, *counts[:-1]], device=x.device).cumsum(0)
         ego = x[first]
-        multi = torch.tensor([c > 1 for c in counts])
+        multi = torch.tensor([c > 1 for c in counts], device=x.device)
         if not bool(multi.any()):
             return ego.clone()
         rows = first[multi]

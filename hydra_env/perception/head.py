@@ -188,11 +188,12 @@ def decode_head(outputs: torch.Tensor, grid: BEVGrid, score_threshold: float = 0
         peaks = heat * (F.max_pool2d(heat[None], 3, stride=1, padding=1)[0] == heat)
         scores, flat = peaks.reshape(-1).topk(min(top_k, peaks.numel()))
         keep = scores >= score_threshold
-        scores, flat = scores[keep].double().numpy(), flat[keep].numpy()
+        scores, flat = scores[keep].double().cpu().numpy(), flat[keep].cpu().numpy()
         h, w = heat.shape[1:]
         labels, cell = np.divmod(flat, h * w)
         iy, ix = np.divmod(cell, w)
-        reg = outputs[NUM_CLASSES:].reshape(REG_CHANNELS, -1)[:, torch.from_numpy(cell)].double().numpy()
+        picked = torch.from_numpy(cell).to(outputs.device)
+        reg = outputs[NUM_CLASSES:].reshape(REG_CHANNELS, -1)[:, picked].double().cpu().numpy()
     x = grid.x_min + (ix + reg[0]) * grid.cell
     y = grid.y_min + (iy + reg[1]) * grid.cell
     size = np.exp(np.clip(reg[3:6], -5.0, 4.0))

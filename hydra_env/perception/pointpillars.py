@@ -45,14 +45,15 @@ class PillarFeatureNet(nn.Module):
             iy = ((p[:, 1] - g.y_min) / g.cell).long().clamp_(0, g.ny - 1)
             pts.append(p)
             pillar.append(b * cells + iy * g.nx + ix)
-        p = torch.cat(pts) if pts else torch.zeros(0, 4)
-        key = torch.cat(pillar) if pillar else torch.zeros(0, dtype=torch.long)
+        device = self.linear.weight.device
+        p = torch.cat(pts) if pts else torch.zeros(0, 4, device=device)
+        key = torch.cat(pillar) if pillar else torch.zeros(0, dtype=torch.long, device=device)
         batch = len(points)
         image = p.new_zeros(batch * cells, self.channels)
         if len(p):
             uniq, inv = torch.unique(key, return_inverse=True)
-            count = torch.zeros(len(uniq)).index_add_(0, inv, torch.ones(len(p)))
-            mean = torch.zeros(len(uniq), 3).index_add_(0, inv, p[:, :3]) / count[:, None]
+            count = p.new_zeros(len(uniq)).index_add_(0, inv, p.new_ones(len(p)))
+            mean = p.new_zeros(len(uniq), 3).index_add_(0, inv, p[:, :3]) / count[:, None]
             cell = uniq % cells
             cx = g.x_min + ((cell % g.nx).float() + 0.5) * g.cell
             cy = g.y_min + ((cell // g.nx).float() + 0.5) * g.cell
