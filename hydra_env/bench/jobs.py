@@ -1,9 +1,9 @@
 """What a benchmark job is and how one is played: ``Job``, its episodes' records, the world seeds.
 
-A *job* is one (preset, noise, world, seed): a worker builds the env once and plays the same
-episode (same sequence, same agents, same noise draws: ``reset(seed=...)`` fixes all of it) with
-every policy in turn, so the message cache is shared across policies and the comparison is
-paired. The *world* is the dataset seed of the scenes (``BENCH_DATA_SEED + w``, ``--worlds``), the
+A *job* is one (preset, noise, world, seed): a worker plays the same episode (same sequence, same
+agents, same noise draws: ``reset(seed=...)`` fixes all of it) with every policy, in lockstep (one
+env per policy, frame by frame, the envs sharing their message cache: :func:`run_job`), so each
+frame's messages are computed once and the comparison is paired. The *world* is the dataset seed of the scenes (``BENCH_DATA_SEED + w``, ``--worlds``), the
 *seed* the sequence index inside it. Each step's final and ground-truth boxes come back to the
 driver, which pools AP per (preset, noise, tag, policy) over all episodes (the HEAL protocol needs
 every frame's detections) and bootstraps it over episodes (:mod:`hydra_env.bench.intervals`).
@@ -23,8 +23,10 @@ from hydra_env.data.synthetic import DatasetConfig
 from hydra_env.metrics import APTable, DetectionAccumulator
 from hydra_env.training.config import TRAIN_DATA_SEED, VAL_DATA_SEED  # torch-free
 
-__all__ = ["BENCH_DATA_SEED", "HELDOUT_WORLD_SEEDS", "RESERVED_DATA_SEEDS", "EpisodeResult", "Job", "StepRecord", "accumulate",
-           "job_record", "recorded_source", "reset_seed", "run_job", "world_seeds"]
+__all__ = ["BENCH_DATA_SEED", "FRAME_CACHE_MB", "HELDOUT_WORLD_SEEDS", "LINKED_CACHE_MB", "PLAY_MODES",
+           "RESERVED_DATA_SEEDS", "WORKER_BASE_MB", "WORKER_MEMORY_MB", "EpisodeResult", "Job", "StepRecord",
+           "accumulate", "cache_sizes", "job_envs", "job_record", "recorded_source", "reset_seed", "run_job",
+           "world_seeds"]
 
 BENCH_DATA_SEED = 4242
 """Dataset seed of the benchmark's first world (neither the detectors' training nor validation split)."""
@@ -138,56 +140,231 @@ def recorded_source(data: Sequence[str]) -> Any:
     return open_dataset(root, fmt, split)
 
 
-def run_job(job: Job) -> list[EpisodeResult]:
+PLAY_MODES = ("lockstep", "sequential")
+"""How :func:`run_job` plays a job's policies: ``lockstep`` (frame by frame, one env per policy, the
+message caches shared) or ``sequential`` (one episode after the other; the reference that lockstep
+must reproduce record for record, timings aside)."""
+
+WORKER_MEMORY_MB = 2048.0
+"""The memory budget of one bench worker (MB of peak RSS) that :func:`job_envs` sizes the message
+caches of a job to: what is left of it beside :data:`WORKER_BASE_MB`, shared by the job's caches,
+each at most what its play needs (:data:`FRAME_CACHE_MB`, :data:`LINKED_CACHE_MB`). Figures behind
+these constants: ``docs/benchmarks.md``, "Bench memory and lockstep"."""
+
+WORKER_BASE_MB = 640.0
+"""A bench worker's peak RSS outside the message caches, measured on the ``main`` experiment's
+``arch`` jobs (three caches): the interpreter with torch and numpy imported (230 MB), every model
+loaded three times (once per cache) and the allocator's heap (the forward passes' working set and
+its free pages, up to the heap trimmer's slack)."""
+
+FRAME_CACHE_MB = 128.0
+"""A job's message cache without links: under lockstep every policy fuses frame t within one round,
+so it needs only frame t and the next frame's observation (an ``arch`` frame: about 30 MB; eight
+collaborators: about 45 MB)."""
+
+LINKED_CACHE_MB = 384.0
+"""A job's message cache under links (``EnvConfig.link``): a late message fuses its sender's frame
+t - d, and a dense map at 27 Mbps arrives 10-11 frames late, so the cache must keep a dozen frames
+(12 ``arch`` frames)."""
+
+
+def run_job(job: Job, play: str = "lockstep", cache_mb: float | None = None,
+            memory_mb: float = WORKER_MEMORY_MB) -> list[EpisodeResult]:
     """Play ``job``'s episode once per policy (in this process): on the generated world of
-    ``job.world``, or on sequence ``job.seed`` of the recorded dataset ``job.data``. Policies with
-    env settings of their own (``PolicySpec.env``, e.g. ``heal``) get an env of their own, built once
-    per distinct setting; results stay in the job's policy order."""
+    ``job.world``, or on sequence ``job.seed`` of the recorded dataset ``job.data``; results in the
+    job's policy order.
+
+    ``play="lockstep"`` (the default) gives every policy an env of its own and steps them frame by
+    frame, the envs sharing message caches (:func:`job_envs`), so each frame's messages are computed
+    once for all policies and can be evicted when the round has passed: the caches stay small
+    (``cache_mb`` each, by default sized to the worker's ``memory_mb``: :func:`cache_sizes`) where
+    replaying the episode policy after policy cycled through more frames than the cache held and
+    recomputed every message. The caches are emptied when the job ends, so a worker's memory does
+    not carry one job's frames into the next. ``play="sequential"``
+    plays the episodes one after the other on one env per distinct ``PolicySpec.env`` (the bench
+    before lockstep; ``cache_mb`` default: EnvConfig's). Both give the same records but for timings
+    (``tests/test_bench_lockstep.py``); a job or policy that sets ``cache_mb`` keeps its value."""
+    if play not in PLAY_MODES:
+        raise ValueError(f"run_job: play must be one of {PLAY_MODES}; got {play!r}")
+    if play == "sequential":
+        return _run_sequential(job, cache_mb)
+    envs = job_envs(job, cache_mb, memory_mb)
+    try:
+        players = [_Player(env, job, spec) for env, spec in zip(envs, job.policies)]
+        for p in players:
+            p.start()
+        while any(p.live for p in players):
+            for p in players:  # one frame of every policy, in the job's order
+                if p.live:
+                    p.step()
+        return [p.result for p in players]
+    finally:
+        _empty_caches(envs)
+
+
+def _empty_caches(envs: Sequence[Any]) -> None:
+    """Drop every cached product of ``envs``' message caches. Why: an env lives on in reference
+    cycles until the garbage collector runs, which memory maps do not prompt (few Python objects),
+    so a worker's RSS grew job after job (to 6.3 GB on ``main``) without this."""
+    for messages in {id(e.messages): e.messages for e in envs}.values():
+        messages.cache.clear()
+        messages.stage1_cache.clear()
+
+
+def _run_sequential(job: Job, cache_mb: float | None) -> list[EpisodeResult]:
+    """Each policy's whole episode in turn, on one env per distinct ``PolicySpec.env`` (each with its
+    own message cache of ``cache_mb``)."""
     envs: dict[tuple[tuple[str, Any], ...], Any] = {}
     out = []
     for spec in job.policies:
         if spec.env not in envs:
-            envs[spec.env] = _build_env(job, spec.env)
-        out.append(_play_episode(envs[spec.env], job, spec))
+            envs[spec.env] = _build_env(job, spec.env, cache_mb)
+        player = _Player(envs[spec.env], job, spec)
+        player.start()
+        while player.live:
+            player.step()
+        out.append(player.result)
+    _empty_caches(list(envs.values()))
     return out
 
 
-def _build_env(job: Job, policy_env: tuple[tuple[str, Any], ...]) -> Any:
-    """The env of ``job`` with ``policy_env``'s EnvConfig fields (which must not clash with the job's)."""
-    from hydra_env.env.factory import make_parallel_env
+def _build_env(job: Job, policy_env: tuple[tuple[str, Any], ...], cache_mb: float | None = None) -> Any:
+    """The env of ``job`` with ``policy_env``'s EnvConfig fields (which must not clash with the
+    job's), with a frame source and message cache of its own."""
+    recorded = _job_source(job)
+    return _make_env(_env_config(job, policy_env, cache_mb, recorded), recorded)
+
+
+def job_envs(job: Job, cache_mb: float | None = None, memory_mb: float = WORKER_MEMORY_MB) -> list[Any]:
+    """One env per policy of ``job`` (its ``PolicySpec.env`` settings applied), in policy order.
+
+    Envs whose message caches would compute the same products (same frames, ego model, zoo, score
+    threshold, aligners and message store: :func:`_cache_key`) share one ``MessageCache``, made by
+    the first of them with ``cache_mb`` MB, by default the share of ``memory_mb`` that
+    :func:`cache_sizes` gives it (a job or policy that sets ``cache_mb`` keeps its own); envs of
+    equal datasets share one frame source. Why: lockstep play (:func:`run_job`) then computes each
+    frame's messages once per cache instead of once per policy, and the models load once per cache."""
+    recorded = _job_source(job)
+    sources: list[tuple[Any, Any]] = []  # (dataset config, source): DatasetConfig need not hash
+    plan = []
+    for spec in job.policies:
+        cfg = _env_config(job, spec.env, None, recorded)
+        source = recorded if recorded is not None else next((s for d, s in sources if d == cfg.dataset), None)
+        if source is None:
+            source = _generated_source(cfg)
+            sources.append((cfg.dataset, source))
+        plan.append((spec, cfg, source, _cache_key(cfg, source)))
+    firsts = {key: cfg for _, cfg, _, key in reversed(plan)}  # the config of each cache's first env
+    sizes = {key: cache_mb for key in firsts} if cache_mb is not None else cache_sizes(firsts, memory_mb)
+    caches: dict[tuple[Any, ...], Any] = {}
+    envs = []
+    for spec, _, source, key in plan:
+        env = _make_env(_env_config(job, spec.env, sizes[key], recorded), source, caches.get(key))
+        caches.setdefault(key, env.messages)
+        envs.append(env)
+    return envs
+
+
+def cache_sizes(configs: dict[Any, Any], memory_mb: float = WORKER_MEMORY_MB) -> dict[Any, float]:
+    """MB of each message cache of a job (``configs``: cache -> the EnvConfig it is made with):
+    what its play needs (:data:`LINKED_CACHE_MB` under links, else :data:`FRAME_CACHE_MB`), at most
+    an equal share of ``memory_mb`` beyond :data:`WORKER_BASE_MB`. ``ValueError`` when that share
+    is under 16 MB (a budget too small for the bench: name a larger one)."""
+    if not configs:
+        return {}
+    share = (float(memory_mb) - WORKER_BASE_MB) / len(configs)
+    if not share >= 16.0:
+        raise ValueError(f"a worker memory budget of {memory_mb!r} MB leaves {share:.0f} MB for each of the job's "
+                         f"{len(configs)} message caches beside {WORKER_BASE_MB:.0f} MB of models and heap; "
+                         f"give at least {WORKER_BASE_MB + 16 * len(configs):.0f} MB")
+    return {key: min(LINKED_CACHE_MB if cfg.link is not None else FRAME_CACHE_MB, share)
+            for key, cfg in configs.items()}
+
+
+def _cache_key(cfg: Any, source: Any) -> tuple[Any, ...]:
+    """What a ``MessageCache`` computes from (beside its size): envs with equal keys may share one."""
+    return (id(source), cfg.ego_model, cfg.zoo_dir, cfg.score_threshold, tuple(cfg.feature_aligners),
+            cfg.message_store)
+
+
+def _env_config(job: Job, policy_env: tuple[tuple[str, Any], ...], cache_mb: float | None, recorded: Any) -> Any:
+    """The EnvConfig of ``job`` with ``policy_env``'s fields (which must not clash with the job's)
+    and the message cache's ``cache_mb`` (unless one of them sets it; None: the config's default);
+    ``recorded``: the job's recorded dataset (:func:`_job_source`) or None."""
+    from hydra_env.config import make_config
 
     overrides = dict(job.overrides)
     clash = sorted(set(overrides) & {k for k, _ in policy_env})
     if clash:
         raise ValueError(f"job overrides {clash} clash with a policy's own env settings {dict(policy_env)}")
     overrides.update(policy_env)
-    if job.data:
-        source = recorded_source(job.data)
-        return make_parallel_env(job.preset, pose_noise=job.noise, source=source, dataset=source.config,
-                                 episode_length=min(job.frames, source.sequence_length(job.seed)), **overrides)
-    return make_parallel_env(job.preset, pose_noise=job.noise, dataset=_dataset(job), **overrides)
+    if cache_mb is not None:
+        overrides.setdefault("cache_mb", float(cache_mb))
+    if recorded is not None:
+        return make_config(job.preset, job.noise, dataset=recorded.config,
+                           episode_length=min(job.frames, recorded.sequence_length(job.seed)), **overrides)
+    return make_config(job.preset, job.noise, dataset=_dataset(job), **overrides)
 
 
-def _play_episode(env: Any, job: Job, spec: PolicySpec) -> EpisodeResult:
-    """One episode of ``job`` played by the policy of ``spec`` on ``env``; every step recorded."""
-    from hydra_env.env.public import public_infos
-    from hydra_env.env.types import EGO
+def _job_source(job: Job) -> Any:
+    """The recorded dataset of ``job`` (None for a generated world, which the env makes from its config)."""
+    return recorded_source(job.data) if job.data else None
 
-    policy = spec.build()
-    result = EpisodeResult(job, spec.name)
-    t0 = time.perf_counter()
-    obs, infos = env.reset(seed=reset_seed(job), options={"sequence": job.seed})
-    policy.reset(env)
-    while env.agents:
+
+def _generated_source(cfg: Any) -> Any:
+    """The synthetic world of ``cfg.dataset`` (what an env without a source builds for itself)."""
+    from hydra_env.data.synthetic import SyntheticDataset
+
+    return SyntheticDataset(cfg.dataset)
+
+
+def _make_env(cfg: Any, source: Any, messages: Any = None) -> Any:
+    """The env of ``cfg`` on ``source`` (None: its own synthetic world), sharing ``messages`` if given."""
+    from hydra_env.env.factory import make_parallel_env
+
+    return make_parallel_env(config=cfg, source=source, messages=messages)
+
+
+class _Player:
+    """One policy's episode of a job in progress: its env, the policy, the records so far and the
+    observations it acts on next. ``wall_s`` of the result sums the time spent in this episode's
+    reset and steps only (under lockstep the other policies' steps interleave)."""
+
+    def __init__(self, env: Any, job: Job, spec: PolicySpec) -> None:
+        self.env, self.job = env, job
+        self.policy = spec.build()
+        self.result = EpisodeResult(job, spec.name)
+        self.obs: dict[str, Any] = {}
+        self.infos: dict[str, Any] = {}
+
+    @property
+    def live(self) -> bool:
+        """Whether the episode has steps left."""
+        return bool(self.env.agents)
+
+    def start(self) -> None:
+        """Reset the env to the job's episode (seed and sequence) and the policy to the env."""
+        t0 = time.perf_counter()
+        self.obs, self.infos = self.env.reset(seed=reset_seed(self.job), options={"sequence": self.job.seed})
+        self.policy.reset(self.env)
+        self.result.wall_s += time.perf_counter() - t0
+
+    def step(self) -> None:
+        """Act on the current frame and record the step."""
+        from hydra_env.env.public import public_infos
+        from hydra_env.env.types import EGO
+
+        t0 = time.perf_counter()
+        env, infos = self.env, self.infos
         kinds = {a: infos[a]["truth"]["kind"] for a in env.agents if a != EGO}
         live = set(env.agents)  # obs/infos also hold the last entries of agents that just left
-        actions = policy.act({a: o for a, o in obs.items() if a in live},
-                             public_infos({a: i for a, i in infos.items() if a in live}))
-        explain = policy.explain() if hasattr(policy, "explain") else {}
-        obs, rewards, _, _, infos = env.step(actions)
-        result.steps.append(_step_record(env.last, infos.get(EGO, {}), float(rewards.get(EGO, 0.0)), kinds, explain))
-    result.wall_s = time.perf_counter() - t0
-    return result
+        actions = self.policy.act({a: o for a, o in self.obs.items() if a in live},
+                                  public_infos({a: i for a, i in infos.items() if a in live}))
+        explain = self.policy.explain() if hasattr(self.policy, "explain") else {}
+        self.obs, rewards, _, _, self.infos = env.step(actions)
+        self.result.steps.append(_step_record(env.last, self.infos.get(EGO, {}), float(rewards.get(EGO, 0.0)),
+                                              kinds, explain))
+        self.result.wall_s += time.perf_counter() - t0
 
 
 def _step_record(last: Any, ego_info: dict[str, Any], reward: float, kinds: dict[str, str],
