@@ -27,29 +27,22 @@ def _frames(n: int, agents: int, shape: tuple[int, int, int], seed: int = 0) -> 
              rng.normal(size=(agents - 1, 3)) * np.array([5.0, 5.0, 0.1])) for _ in range(n)]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--agents", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--device", default="cpu")
-    args = parser.parse_args()
-    tune_allocator()
-    torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    model = zoo.load_collaborative("pp-d0-s0").eval().to(device)
+def measure(device: str = "cpu", batch: int = 16, agents: int = 2, repeats: int = 3) -> dict[str, float | bool]:
+    """Frames per second one per forward and ``batch`` per forward on ``device``, their ratio, and
+    whether the two give the same bits (and the largest difference)."""
+    dev = torch.device(device)
+    model = zoo.load_collaborative("pp-d0-s0").eval().to(dev)
     info = model.info
-    frames = [(f.to(device), p) for f, p in _frames(args.batch, args.agents,
-                                                    (info.feature_channels, info.feature_grid.ny, info.feature_grid.nx))]
+    frames = [(f.to(dev), p) for f, p in _frames(batch, agents,
+                                                 (info.feature_channels, info.feature_grid.ny, info.feature_grid.nx))]
 
     def sync() -> None:
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
 
     one_s, many_s = [], []
     with torch.no_grad():
-        for _ in range(args.repeats):
+        for _ in range(repeats):
             sync()
             t = time.perf_counter()
             one = [model.fused_outputs([f], [p])[0][0] for f, p in frames]
@@ -60,12 +53,28 @@ def main() -> None:
             sync()
             many_s.append(time.perf_counter() - t)
     t1, tn = float(np.median(one_s)), float(np.median(many_s))
-    same = all(torch.equal(a, b) for a, b in zip(one, many))
-    diff = max(float((a - b).abs().max()) for a, b in zip(one, many))
-    print(f"device {device}, {args.threads} thread(s), {args.batch} frames of {args.agents} agents, median of {args.repeats}")
-    print(f"  one frame per forward: {args.batch / t1:7.2f} frames/s   ({t1 * 1e3 / args.batch:.1f} ms a frame)")
-    print(f"  {args.batch} frames per forward: {args.batch / tn:7.2f} frames/s   ({tn * 1e3 / args.batch:.1f} ms a frame)")
-    print(f"  batched / one by one throughput: {t1 / tn:.2f}x; bit-identical: {same} (max |diff| {diff:.3g})")
+    return {"one_fps": batch / t1, "batched_fps": batch / tn, "ratio": t1 / tn,
+            "identical": all(torch.equal(a, b) for a, b in zip(one, many)),
+            "max_diff": max(float((a - b).abs().max()) for a, b in zip(one, many))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--agents", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    tune_allocator()
+    torch.set_num_threads(args.threads)
+    r = measure(args.device, args.batch, args.agents, args.repeats)
+    print(f"device {args.device}, {args.threads} thread(s), {args.batch} frames of {args.agents} agents, "
+          f"median of {args.repeats}")
+    print(f"  one frame per forward: {r['one_fps']:7.2f} frames/s   ({1e3 / r['one_fps']:.1f} ms a frame)")
+    print(f"  {args.batch} frames per forward: {r['batched_fps']:7.2f} frames/s   ({1e3 / r['batched_fps']:.1f} ms a frame)")
+    print(f"  batched / one by one throughput: {r['ratio']:.2f}x; bit-identical: {r['identical']} "
+          f"(max |diff| {r['max_diff']:.3g})")
 
 
 if __name__ == "__main__":
