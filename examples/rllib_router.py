@@ -12,6 +12,10 @@ not read action masks, so ``DropEmptySlots`` routes an empty slot DROP, the only
 AP), given to every agent; the printed return is the ego's, summed over the episode's frames.
 ``numeric_infos=True`` keeps the infos to a few numbers. RLlib's new API stack (the default in
 ray 2.60) runs here in one process: a local env runner and a local learner, on the CPU.
+
+With a message store of the same world (built once: ``hydra-env cache build --preset churn --seed 0
+--sequences 1 --frames 8 --out /tmp/store``), ``--message-store /tmp/store`` reads every agent's
+message from it instead of computing it each episode (the same episodes, faster).
 """
 
 from __future__ import annotations
@@ -47,10 +51,11 @@ class DropEmptySlots(BaseParallelWrapper):
 
 
 def make_env(config: Mapping[str, Any]) -> ParallelPettingZooEnv:
-    """The multi-agent env RLlib trains on (``config``: ``frames``, ``seed``)."""
+    """The multi-agent env RLlib trains on (``config``: ``frames``, ``seed``, optionally ``message_store``)."""
     world = DatasetConfig(seed=config["seed"], num_sequences=1, num_frames=config["frames"],
                           domains=("d0", "d1", "d2"))
-    base = hydra_env.parallel_env("churn", pose_noise=0.2, seed=config["seed"], dataset=world)
+    store = {"message_store": config["message_store"]} if config.get("message_store") else {}
+    base = hydra_env.parallel_env("churn", pose_noise=0.2, seed=config["seed"], dataset=world, **store)
     return ParallelPettingZooEnv(DropEmptySlots(FixedSlots(base, SLOTS, numeric_infos=True)))
 
 
@@ -60,8 +65,9 @@ def main(argv: Sequence[str] | None = None) -> list[float]:
     p.add_argument("--frames", type=int, default=8, help="frames per episode of the tiny world")
     p.add_argument("--batch", type=int, default=64, help="env steps sampled per iteration")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--message-store", default="", help="a message store of the same world (hydra-env cache build)")
     args = p.parse_args(argv)
-    env_config = {"frames": args.frames, "seed": args.seed}
+    env_config = {"frames": args.frames, "seed": args.seed, "message_store": args.message_store}
 
     check_multiagent_environments(make_env(env_config))  # raises ValueError on a malformed env
     print("RLlib's check_multiagent_environments passed")
