@@ -143,6 +143,11 @@ class StoreFingerprint:
         if not isinstance(data, dict) or set(data) != set(keys):
             got = sorted(data) if isinstance(data, dict) else type(data).__name__
             raise MessageStoreError(f"manifest field fingerprint must hold exactly {list(keys)}; got {got}")
+        types = {"source": dict, "ego_model": str, "ego_sha256": str, "score_threshold": (int, float), "crop_grid": dict,
+                 "aligners": list, "torch": str}
+        for k, t in types.items():
+            if not isinstance(data[k], t) or isinstance(data[k], bool):
+                raise MessageStoreError(f"manifest field fingerprint.{k} has the wrong type: {data[k]!r:.200}")
         try:
             aligners = tuple((str(a), str(b)) for a, b in data["aligners"])
         except (TypeError, ValueError):

@@ -85,7 +85,8 @@ class StorePlan:
 
     @property
     def nbytes(self) -> int:
-        """Estimated bytes of the store: its maps (exact) plus 64 KiB a row for boxes and hit counts (a bound)."""
+        """Estimated bytes of the store: its maps (exact) plus an allowance of 64 KiB a row for boxes,
+        hit counts and digests (they take a few kB)."""
         return sum(g.nbytes(self.confidence) for g in self.groups) + 2**16 * self.rows
 
     def describe(self) -> str:
