@@ -292,7 +292,7 @@ def _write_tree(plan: StorePlan, cache: MessageCache, files: StoreFiles, progres
         files.save(f"hits/{d}/offsets.npy", np.cumsum([0, *(len(c) for c in counts)]).astype(np.int64))
         files.save(f"hits/{d}/counts.npy", _concat(counts, np.int64, f"hits/{d}/counts.npy"))
     built = {"hydra_env": __version__, "torch_threads": torch.get_num_threads(), "numpy": np.__version__,
-             "frames": len(plan.frames), "rows": plan.rows}
+             "frames": len(plan.frames), "rows": plan.rows, "device": str(getattr(cache, "device", "cpu"))}
     write_manifest(files, cache.fingerprint(), groups, list(plan.hits), built)
 
 
