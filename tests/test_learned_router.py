@@ -18,15 +18,28 @@ TINY_ARGS = dict(preset="latent", slots=3, num_sequences=1, num_frames=4, held_o
                  subproc=False, n_steps=128, batch_size=64, progress=False)
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
-    """1024 PPO steps on a 4-frame latent world (seeded), and the checkpoint it saves."""
-    out = tmp_path_factory.mktemp("router")
-    args = TrainRouterArgs(**TINY_ARGS, total_steps=1024, log=str(out / "logs"), out=str(out / "router"))
+def _train(out: Path, total_steps: int, **kw):  # noqa: ANN003, ANN202
+    args = TrainRouterArgs(**{**TINY_ARGS, **kw}, total_steps=total_steps, log=str(out / "logs"),
+                           out=str(out / "router"))
     model, summary = train_router(args)
     card = RouterCard.new(args.slots, tuple(args.net_arch), False, {"command": "test"}, summary)
     save_checkpoint(model.policy, card, args.out)
     return model, summary, args
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    """1024 PPO steps on a 4-frame latent world (seeded), and the checkpoint it saves: what beating a
+    random router needs (about 2 minutes on 2 cores, so only the slow test below asks for it)."""
+    return _train(tmp_path_factory.mktemp("router"), 1024)
+
+
+@pytest.fixture(scope="module")
+def briefly_trained(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    """One PPO rollout and update (64 steps) on the same world, and its checkpoint: the tests of the
+    checkpoint's plumbing (the plain env's view, the bench, load errors) need trained weights, not a
+    router that is any good, and 1024 steps cost them about 15x as much."""
+    return _train(tmp_path_factory.mktemp("router_brief"), 64, n_steps=64)
 
 
 def _tiny_env(args: TrainRouterArgs) -> CentralRouterEnv:
@@ -46,8 +59,9 @@ def test_ppo_router_beats_a_random_router(trained) -> None:  # noqa: ANN001
     assert (Path(args.log) / "progress.csv").is_file()
 
 
-def test_learned_router_on_the_plain_env_matches_the_gym_view(trained) -> None:  # noqa: ANN001
-    model, _, args = trained
+def test_learned_router_on_the_plain_env_matches_the_gym_view(briefly_trained) -> None:  # noqa: ANN001
+    model, summary, args = briefly_trained
+    assert summary["steps"] >= 64
     env = _tiny_env(args)
     obs, _ = env.reset(seed=5)
     view_routes, done = [], False
@@ -66,19 +80,19 @@ def test_learned_router_on_the_plain_env_matches_the_gym_view(trained) -> None: 
     assert router.explain()["routes"] == plain_routes[-1][0]
 
 
-def test_learned_router_runs_in_the_bench(trained) -> None:  # noqa: ANN001
+def test_learned_router_runs_in_the_bench(briefly_trained) -> None:  # noqa: ANN001
     from hydra_env.bench.policy_strings import parse_policy
     from hydra_env.bench.runner import Job, run_job
 
-    _, _, args = trained
+    _, _, args = briefly_trained
     spec = parse_policy(f"policies.learned_router:LearnedRouter(path={args.out!r})")
     [result] = run_job(Job("churn", 0.4, 0, 4, (spec,)))
     assert len(result.steps) == 4 and all(0.0 <= s.reward <= 1.0 for s in result.steps)
     assert all(set(s.routes.values()) <= {"DROP", "LATE", "INTERMEDIATE"} for s in result.steps)
 
 
-def test_checkpoint_errors_are_clear(tmp_path: Path, trained) -> None:  # noqa: ANN001
-    _, _, args = trained
+def test_checkpoint_errors_are_clear(tmp_path: Path, briefly_trained) -> None:  # noqa: ANN001
+    _, _, args = briefly_trained
     with pytest.raises(FileNotFoundError, match="router checkpoint file .*nothing.safetensors not found"):
         load_checkpoint(tmp_path / "nothing")
     meta = json.loads(Path(args.out + ".json").read_text())
