@@ -27,9 +27,14 @@ def random_actions(env, obs, rng: np.random.Generator, ego=(0, 0)) -> dict:  # n
             for a in env.agents}
 
 
+ONE_SEQUENCE = DatasetConfig(seed=3, num_sequences=1, num_frames=5, domains=("d0", "d1", "d2"))
+"""For the API test of the fixed-collaborator presets: its two episodes (it stops each at the end) need
+no second sequence, and the second replays the message cache; churn keeps SMALL's arrivals and departures."""
+
+
 @pytest.mark.parametrize("preset", PRESETS)
 def test_parallel_api_test_passes(preset: str) -> None:
-    env = make(preset, pose_noise=0.2, max_agents=40)
+    env = make(preset, pose_noise=0.2, max_agents=40, **({} if preset == "churn" else {"dataset": ONE_SEQUENCE}))
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="No agents present but not all possible_agents")  # pool > used
         parallel_api_test(env, num_cycles=200)
@@ -106,7 +111,8 @@ def test_zero_pose_noise_reports_true_poses_and_noise_moves_them() -> None:
     assert max(offsets) > 0.2
 
 
-def rollout(seed: int, preset: str = "churn", steps: int = 20) -> list[str]:
+def rollout(seed: int, preset: str = "churn", steps: int = 12) -> list[str]:
+    """Digests of ``steps`` random steps: 12 cross the end of SMALL's 8-frame episode and an unseeded reset."""
     env = make(preset, pose_noise=0.3)
     obs, infos = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
@@ -191,12 +197,12 @@ def test_render_rgb_array() -> None:
         make("latent", render_mode="ascii")
 
 
-@pytest.mark.parametrize("steps", [pytest.param(250, id="250-steps"),
+@pytest.mark.parametrize("steps", [pytest.param(120, id="120-steps"),
                                    pytest.param(1000, id="1000-steps", marks=pytest.mark.slow)])
 def test_churn_stress_every_id_once_per_episode(steps: int) -> None:
     """Random routes through many churn episodes: no id comes back within an episode, arrivals earn
-    nothing on their first step. The default run plays 250 steps (about 70 s on 2 cores, the single
-    slowest test before); ``-m slow`` the full 1000."""
+    nothing on their first step. The default run plays 120 steps (at least 6 episodes, both sequences;
+    250 took about 70 s on 2 cores, the single slowest test); ``-m slow`` the full 1000."""
     env = make("churn", pose_noise=0.2, cache_entries=20000, max_agents=64,
                dataset=DatasetConfig(seed=5, num_sequences=2, num_frames=20, domains=("d0", "d1", "d2")))
     obs, infos = env.reset(seed=11)
