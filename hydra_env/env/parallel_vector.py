@@ -41,21 +41,11 @@ from gymnasium.vector import VectorEnv
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 
 from hydra_env.core.checks import is_int
+from hydra_env.env.spaces import zero_sample
 
 __all__ = ["ParallelVectorEnv"]
 
 MODES = ("sync", "async")
-
-
-def _zeros(space: spaces.Space) -> Any:
-    """An all-zeros sample of ``space`` (the row of an absent agent)."""
-    if isinstance(space, spaces.Dict):
-        return {k: _zeros(s) for k, s in space.spaces.items()}
-    if isinstance(space, spaces.Tuple):
-        return tuple(_zeros(s) for s in space.spaces)
-    if isinstance(space, spaces.Discrete):
-        return np.int64(space.start)
-    return np.zeros(space.shape, dtype=space.dtype)
 
 
 def _row(batch: Any, i: int) -> Any:
@@ -193,7 +183,7 @@ class ParallelVectorEnv:
         self._obs_spaces: dict[str, spaces.Space] = obs_spaces
         self._act_spaces: dict[str, spaces.Space] = act_spaces
         self._batched_obs = {a: batch_space(s, self.num_envs) for a, s in obs_spaces.items()}
-        self._zero = {a: _zeros(s) for a, s in obs_spaces.items()}
+        self._zero = {a: zero_sample(s) for a, s in obs_spaces.items()}
         self._agents: list[list[str]] = [[] for _ in range(self.num_envs)]
         self._needs_reset = [True] * self.num_envs
         self._was_reset = False

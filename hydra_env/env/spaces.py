@@ -32,7 +32,7 @@ from hydra_env.perception.types import ARCHITECTURES, ModelInfo
 
 __all__ = ["EGO_MASK_SIZE", "SMOOTHING_CHOICES", "EgoActionSpace", "action_space_collaborator", "action_space_ego",
            "copy_tree", "observation_space_collaborator", "observation_space_ego", "pack_detections", "split_ego_mask",
-           "unpack_boxes", "unpack_detections"]
+           "unpack_boxes", "unpack_detections", "zero_sample"]
 
 _BOX = np.float32
 SMOOTHING_CHOICES = 2
@@ -58,6 +58,18 @@ def copy_tree(value: Any) -> Any:
     if isinstance(value, list):
         return [copy_tree(v) for v in value]
     return value
+
+
+def zero_sample(space: spaces.Space) -> Any:
+    """An all-zeros element of ``space`` (nested for Dict / Tuple; ``start`` for Discrete): what an
+    empty slot or an absent agent observes."""
+    if isinstance(space, spaces.Dict):
+        return {k: zero_sample(s) for k, s in space.spaces.items()}
+    if isinstance(space, spaces.Tuple):
+        return tuple(zero_sample(s) for s in space.spaces)
+    if isinstance(space, spaces.Discrete):
+        return int(space.start)
+    return np.zeros(space.shape, dtype=space.dtype)
 
 
 def _det_spaces(prefix: str, k: int) -> dict[str, spaces.Space]:

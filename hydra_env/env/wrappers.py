@@ -36,7 +36,7 @@ from pettingzoo import ParallelEnv
 
 from hydra_env.core.checks import is_int
 from hydra_env.env.slots import SlotAssigner, SlotState
-from hydra_env.env.spaces import copy_tree
+from hydra_env.env.spaces import copy_tree, zero_sample
 from hydra_env.env.types import EGO, Route
 
 __all__ = ["FixedSlots", "fixed_slots_name", "slot_name"]
@@ -76,17 +76,6 @@ def fixed_slots_name(name: str, slots: int) -> str:
     return f"{match[1]}_fixed{slots}{match[2]}" if match else f"{name}_fixed{slots}"
 
 
-def _zeros(space: spaces.Space) -> Any:
-    """An all-zeros sample of ``space`` (nested for Dict/Tuple)."""
-    if isinstance(space, spaces.Dict):
-        return {k: _zeros(s) for k, s in space.spaces.items()}
-    if isinstance(space, spaces.Tuple):
-        return tuple(_zeros(s) for s in space.spaces)
-    if isinstance(space, spaces.Discrete):
-        return int(space.start)
-    return np.zeros(space.shape, dtype=space.dtype)
-
-
 class FixedSlots(ParallelEnv):
     """Wrap a :class:`~hydra_env.env.parallel_env.HydraParallelEnv` (see the module docstring)."""
 
@@ -109,7 +98,7 @@ class FixedSlots(ParallelEnv):
         self._slot_act_space = env.action_space(collab)
         self._ego_obs_space = env.observation_space(EGO)
         self._routes = int(self._slot_act_space.n)
-        self._empty = {**_zeros(base), "action_mask": _drop_only(self._routes),
+        self._empty = {**zero_sample(base), "action_mask": _drop_only(self._routes),
                        "active": np.zeros(1, dtype=np.int8), "fresh": np.zeros(1, dtype=np.int8)}
 
     # -- spaces -----------------------------------------------------------------------------
