@@ -16,10 +16,20 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def run_in_fresh_process(code: str, hash_seed: str) -> str:
     """stdout of ``code`` run by a new interpreter (other hash salt) with the repo on ``sys.path``."""
+    return run_in_fresh_processes([(code, hash_seed)])[0]
+
+
+def run_in_fresh_processes(runs: list[tuple[str, str]]) -> list[str]:
+    """:func:`run_in_fresh_process` of each ``(code, hash_seed)``, the interpreters started together (a
+    test that compares fresh processes waits for the slowest, not for their sum); stdouts in order."""
     prelude = f"import sys; sys.path[:0] = [{str(ROOT)!r}, {str(ROOT / 'tests')!r}];"
-    out = subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, check=True,
-                         env={"PYTHONHASHSEED": hash_seed, "PATH": ""})
-    return out.stdout.strip()
+    procs = [subprocess.Popen([sys.executable, "-c", prelude + code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env={"PYTHONHASHSEED": hash_seed, "PATH": ""}) for code, hash_seed in runs]
+    outs = [p.communicate() for p in procs]
+    for p, (stdout, stderr) in zip(procs, outs):
+        if p.returncode:
+            raise subprocess.CalledProcessError(p.returncode, p.args, stdout, stderr)
+    return [stdout.strip() for stdout, _ in outs]
 
 
 def digest(*items: Any) -> str:

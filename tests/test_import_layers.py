@@ -10,7 +10,7 @@ import re
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, run_in_fresh_process
+from conftest import ROOT, run_in_fresh_process, run_in_fresh_processes
 
 PACKAGE = ROOT / "hydra_env"
 
@@ -19,33 +19,52 @@ TRAINING_ONLY = ("hydra_env.data.synthetic", "hydra_env.world", "hydra_env.metri
 """Module prefixes that only data generation and training need."""
 
 
-def _loaded_after(statement: str, prefixes: tuple[str, ...]) -> list[str]:
-    """Modules starting with one of ``prefixes`` in ``sys.modules`` of a fresh interpreter after ``statement``."""
-    code = (f"{statement}; import json; "
+def _code(statement: str, prefixes: tuple[str, ...]) -> str:
+    """Code printing the modules starting with one of ``prefixes`` in ``sys.modules`` after ``statement``."""
+    return (f"{statement}; import json; "
             f"print(json.dumps(sorted(m for m in sys.modules if m.startswith({prefixes!r}))))")
-    return json.loads(run_in_fresh_process(code, "0"))
+
+
+MODELS = ("hydra_env.perception.detector", "hydra_env.perception.collaborative", "hydra_env.perception.zoo")
+LOAD_THE_ZOO = ("import torch; from hydra_env.perception import zoo; zoo.load_collaborative('pp-d0-s0'); "
+                "[zoo.load(n) for n in zoo.available()]")
+STATEMENTS = {"import torch": TRAINING_ONLY, **{f"import torch, {m}": TRAINING_ONLY for m in MODELS},
+              LOAD_THE_ZOO: TRAINING_ONLY, "import hydra_env.env.parallel_env": ("hydra_env.training",)}
 
 
 @pytest.fixture(scope="module")
-def loaded_by_torch() -> set[str]:
+def loaded() -> dict[str, list[str]]:
+    """The modules of its prefixes in ``sys.modules`` after each of ``STATEMENTS``, each run by its own
+    fresh interpreter (hash salt 0), two interpreters at a time (each imports torch: a few seconds apiece,
+    run one after another before)."""
+    items = list(STATEMENTS.items())
+    out: dict[str, list[str]] = {}
+    for i in range(0, len(items), 2):
+        pair = items[i:i + 2]
+        for (statement, _), stdout in zip(pair, run_in_fresh_processes([(_code(*it), "0") for it in pair])):
+            out[statement] = json.loads(stdout)
+    return out
+
+
+@pytest.fixture(scope="module")
+def loaded_by_torch(loaded: dict[str, list[str]]) -> set[str]:
     """What ``import torch`` itself loads of those (``torch.hub`` imports tqdm)."""
-    return set(_loaded_after("import torch", TRAINING_ONLY))
+    return set(loaded["import torch"])
 
 
-@pytest.mark.parametrize("module", ["hydra_env.perception.detector", "hydra_env.perception.collaborative",
-                                    "hydra_env.perception.zoo"])
-def test_importing_a_model_imports_no_data_generation_metrics_or_tqdm(module: str, loaded_by_torch: set[str]) -> None:
-    assert set(_loaded_after(f"import torch, {module}", TRAINING_ONLY)) == loaded_by_torch
+@pytest.mark.parametrize("module", MODELS)
+def test_importing_a_model_imports_no_data_generation_metrics_or_tqdm(module: str, loaded: dict[str, list[str]],
+                                                                      loaded_by_torch: set[str]) -> None:
+    assert set(loaded[f"import torch, {module}"]) == loaded_by_torch
 
 
-def test_loading_the_zoo_models_imports_no_training_code(loaded_by_torch: set[str]) -> None:
-    statement = ("import torch; from hydra_env.perception import zoo; zoo.load_collaborative('pp-d0-s0'); "
-                 "[zoo.load(n) for n in zoo.available()]")
-    assert set(_loaded_after(statement, TRAINING_ONLY)) == loaded_by_torch
+def test_loading_the_zoo_models_imports_no_training_code(loaded: dict[str, list[str]],
+                                                         loaded_by_torch: set[str]) -> None:
+    assert set(loaded[LOAD_THE_ZOO]) == loaded_by_torch
 
 
-def test_the_env_imports_no_training_code() -> None:
-    assert _loaded_after("import hydra_env.env.parallel_env", ("hydra_env.training",)) == []
+def test_the_env_imports_no_training_code(loaded: dict[str, list[str]]) -> None:
+    assert loaded["import hydra_env.env.parallel_env"] == []
 
 
 def test_importing_detections_leaves_the_allocator_and_torch_alone() -> None:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import hydra_env
-from conftest import digest, run_in_fresh_process
+from conftest import digest, run_in_fresh_processes
 from hydra_env.data import DatasetConfig
 from hydra_env.env.central import CentralRouterEnv
 from hydra_env.env.public import public_infos
@@ -197,6 +197,6 @@ print(digest(*outputs))
 def test_rewards_and_observations_are_identical_across_processes() -> None:
     """Two fresh interpreters (other hash salts), one thread each: the same episode, byte for byte
     (rewards, observations with feature maps, infos)."""
-    first = run_in_fresh_process(EPISODE_DIGEST, "0")
+    first, second = run_in_fresh_processes([(EPISODE_DIGEST, "0"), (EPISODE_DIGEST, "4242")])  # side by side
     assert len(first) == 64
-    assert run_in_fresh_process(EPISODE_DIGEST, "4242") == first
+    assert second == first
