@@ -3,10 +3,12 @@
 A *job* is one (preset, noise, world, seed): a worker plays the same episode (same sequence, same
 agents, same noise draws: ``reset(seed=...)`` fixes all of it) with every policy, in lockstep (one
 env per policy, frame by frame, the envs sharing their message cache: :func:`run_job`), so each
-frame's messages are computed once and the comparison is paired. The *world* is the dataset seed of the scenes (``BENCH_DATA_SEED + w``, ``--worlds``), the
-*seed* the sequence index inside it. Each step's final and ground-truth boxes come back to the
-driver, which pools AP per (preset, noise, tag, policy) over all episodes (the HEAL protocol needs
-every frame's detections) and bootstraps it over episodes (:mod:`hydra_env.bench.intervals`).
+frame's messages are computed once and the comparison is paired. The *world* is the dataset seed
+of the scenes (``BENCH_DATA_SEED + w``, ``--worlds``), the *seed* the sequence index inside it.
+Each step's final and ground-truth boxes come back to the driver, which pools AP per (preset,
+noise, tag, policy) over all episodes (the HEAL protocol needs every frame's detections) and
+bootstraps it over episodes (:mod:`hydra_env.bench.intervals`). A step's ``step_ms`` is the env's
+``step_total`` of that policy's step as played (``docs/benchmarks.md``, "Bench memory and lockstep").
 """
 
 from __future__ import annotations
@@ -152,10 +154,10 @@ each at most what its play needs (:data:`FRAME_CACHE_MB`, :data:`LINKED_CACHE_MB
 these constants: ``docs/benchmarks.md``, "Bench memory and lockstep"."""
 
 WORKER_BASE_MB = 640.0
-"""A bench worker's peak RSS outside the message caches, measured on the ``main`` experiment's
-``arch`` jobs (three caches): the interpreter with torch and numpy imported (230 MB), every model
-loaded three times (once per cache) and the allocator's heap (the forward passes' working set and
-its free pages, up to the heap trimmer's slack)."""
+"""A bench worker's peak RSS outside the message caches: about 530 MB measured on the ``main``
+experiment's ``arch`` jobs (three caches; the interpreter with torch and numpy imported, 230 MB,
+each cache's models, and the allocator's heap: the forward passes' working set and its free pages
+up to the heap trimmer's slack), plus a margin."""
 
 FRAME_CACHE_MB = 128.0
 """A job's message cache without links: under lockstep every policy fuses frame t within one round,
@@ -239,7 +241,7 @@ def job_envs(job: Job, cache_mb: float | None = None, memory_mb: float = WORKER_
     """One env per policy of ``job`` (its ``PolicySpec.env`` settings applied), in policy order.
 
     Envs whose message caches would compute the same products (same frames, ego model, zoo, score
-    threshold, aligners and message store: :func:`_cache_key`) share one ``MessageCache``, made by
+    threshold, aligners, message store and device: :func:`_cache_key`) share one ``MessageCache``, made by
     the first of them with ``cache_mb`` MB, by default the share of ``memory_mb`` that
     :func:`cache_sizes` gives it (a job or policy that sets ``cache_mb`` keeps its own); envs of
     equal datasets share one frame source. Why: lockstep play (:func:`run_job`) then computes each
@@ -282,9 +284,10 @@ def cache_sizes(configs: dict[Any, Any], memory_mb: float = WORKER_MEMORY_MB) ->
 
 
 def _cache_key(cfg: Any, source: Any) -> tuple[Any, ...]:
-    """What a ``MessageCache`` computes from (beside its size): envs with equal keys may share one."""
+    """What a ``MessageCache`` computes from (beside its size; what ``HydraParallelEnv`` checks of a
+    shared one): envs with equal keys may share one."""
     return (id(source), cfg.ego_model, cfg.zoo_dir, cfg.score_threshold, tuple(cfg.feature_aligners),
-            cfg.message_store)
+            cfg.message_store, cfg.device)
 
 
 def _env_config(job: Job, policy_env: tuple[tuple[str, Any], ...], cache_mb: float | None, recorded: Any) -> Any:

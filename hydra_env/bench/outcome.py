@@ -6,6 +6,7 @@ a Ray task, or the driver itself), so the engines differ only in scheduling.
 
 from __future__ import annotations
 
+import gc
 import os
 import resource
 import socket
@@ -56,9 +57,12 @@ def prepare_worker() -> None:
 
 
 def execute_job(index: int, job: Job) -> JobOutcome:
-    """Run ``job`` here (:func:`~hydra_env.bench.jobs.run_job`) and measure its cost."""
+    """Run ``job`` here (:func:`~hydra_env.bench.jobs.run_job`) and measure its cost. The job's envs
+    are collected before the next job (they hold reference cycles, and their models and buffers
+    would otherwise wait for the garbage collector, adding to the next job's peak RSS)."""
     usage0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     episodes = run_job(job)
+    gc.collect()
     usage1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu = (usage1.ru_utime - usage0.ru_utime) + (usage1.ru_stime - usage0.ru_stime)
     cost = JobCost(cpu_s=cpu, peak_rss_mb=_peak_rss_mb(), wall_s=time.perf_counter() - t0,
