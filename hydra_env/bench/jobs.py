@@ -182,10 +182,12 @@ def run_job(job: Job, play: str = "lockstep", cache_mb: float | None = None,
     (``cache_mb`` each, by default sized to the worker's ``memory_mb``: :func:`cache_sizes`) where
     replaying the episode policy after policy cycled through more frames than the cache held and
     recomputed every message. The caches are emptied when the job ends, so a worker's memory does
-    not carry one job's frames into the next. ``play="sequential"``
-    plays the episodes one after the other on one env per distinct ``PolicySpec.env`` (the bench
-    before lockstep; ``cache_mb`` default: EnvConfig's). Both give the same records but for timings
-    (``tests/test_bench_lockstep.py``); a job or policy that sets ``cache_mb`` keeps its value."""
+    not carry one job's frames into the next.
+
+    ``play="sequential"`` plays the episodes one after the other on one env per distinct
+    ``PolicySpec.env`` (the bench before lockstep; ``cache_mb`` default: EnvConfig's). Both give the
+    same records but for timings (``tests/test_bench_lockstep.py``); a job or policy that sets
+    ``cache_mb`` keeps its value."""
     if play not in PLAY_MODES:
         raise ValueError(f"run_job: play must be one of {PLAY_MODES}; got {play!r}")
     if play == "sequential":
@@ -241,8 +243,8 @@ def job_envs(job: Job, cache_mb: float | None = None, memory_mb: float = WORKER_
     """One env per policy of ``job`` (its ``PolicySpec.env`` settings applied), in policy order.
 
     Envs whose message caches would compute the same products (same frames, ego model, zoo, score
-    threshold, aligners, message store and device: :func:`_cache_key`) share one ``MessageCache``, made by
-    the first of them with ``cache_mb`` MB, by default the share of ``memory_mb`` that
+    threshold, aligners, message store and device: :func:`_cache_key`) share one ``MessageCache``,
+    made by the first of them with ``cache_mb`` MB, by default the share of ``memory_mb`` that
     :func:`cache_sizes` gives it (a job or policy that sets ``cache_mb`` keeps its own); envs of
     equal datasets share one frame source. Why: lockstep play (:func:`run_job`) then computes each
     frame's messages once per cache instead of once per policy, and the models load once per cache."""
