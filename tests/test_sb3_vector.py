@@ -11,7 +11,7 @@ from hydra_env.env.central import CentralRouterEnv
 from hydra_env.env.vector import CentralRouterVectorEnv
 from policies.sb3_vector import SB3VectorEnv
 
-TINY = DatasetConfig(seed=3, num_sequences=1, num_frames=3, domains=("d0", "d1", "d2"))
+TINY = DatasetConfig(seed=3, num_sequences=1, num_frames=2, domains=("d0", "d1", "d2"))
 KW = {"preset": "latent", "slots": 2, "dataset": TINY}
 
 
@@ -50,7 +50,7 @@ def test_ppo_learns_the_same_policy_on_either() -> None:
 
     torch.set_num_threads(1)
     params = []
-    for vec in _pair():
+    for vec in _pair(1):
         model = PPO("MultiInputPolicy", vec, n_steps=8, batch_size=8, n_epochs=2, seed=0, device="cpu", verbose=0,
                     policy_kwargs={"net_arch": [16]})
         model.learn(total_timesteps=16)

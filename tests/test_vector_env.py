@@ -96,6 +96,8 @@ def test_actions_of_the_wrong_shape_are_refused() -> None:
     vec.close()
 
 
+@pytest.mark.slow  # 25 s (two spawned interpreters importing torch); Gymnasium's AsyncVectorEnv does the work, and
+# tests/test_parallel_vector.py::test_async_equals_sync covers the spawned-worker path of our own code
 def test_async_mode_equals_sync() -> None:
     """The subprocess variant (spawned workers) returns what the in-process one does."""
     kw = {"preset": "latent", "slots": 2, "dataset": TINY}

@@ -38,8 +38,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 
 from hydra_env.geometry.transforms import wrap_angle
 
@@ -70,6 +68,8 @@ class PoseSmoother:
         self.config = config if config is not None else PoseSmootherConfig()
         pose = _pose(first_pose, "first_pose")
         cov = _cov(first_cov, "first_cov")
+        from filterpy.kalman import KalmanFilter  # here, not at import: filterpy pulls in scipy.stats (1-2 s)
+
         kf = KalmanFilter(dim_x=6, dim_z=3)
         kf.x = np.r_[pose[:2], wrap_angle(pose[2]), 0.0, 0.0, 0.0].reshape(6, 1)
         p = np.zeros((6, 6))
@@ -122,6 +122,8 @@ class PoseSmoother:
             self._dt = float(dt)
             self._f = np.eye(6)
             self._f[:3, 3:] = dt * np.eye(3)
+            from filterpy.common import Q_discrete_white_noise
+
             q = Q_discrete_white_noise(dim=2, dt=float(dt), var=1.0, block_size=3, order_by_dim=False)
             self._q = q * np.outer(self._scale, self._scale)
         kf.predict(F=self._f, Q=self._q)
