@@ -288,8 +288,9 @@ def cache_sizes(configs: dict[Any, Any], memory_mb: float = WORKER_MEMORY_MB) ->
 def _cache_key(cfg: Any, source: Any) -> tuple[Any, ...]:
     """What a ``MessageCache`` computes from (beside its size; what ``HydraParallelEnv`` checks of a
     shared one): envs with equal keys may share one."""
-    return (id(source), cfg.ego_model, cfg.zoo_dir, cfg.score_threshold, tuple(cfg.feature_aligners),
-            cfg.message_store, cfg.device)
+    from hydra_env.env.messages import message_cache_settings
+
+    return (id(source), *message_cache_settings(cfg).values())
 
 
 def _env_config(job: Job, policy_env: tuple[tuple[str, Any], ...], cache_mb: float | None, recorded: Any) -> Any:

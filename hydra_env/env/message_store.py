@@ -539,16 +539,16 @@ class MessageStore:
         return _index(keys, f"message store file {self._path(base + '/keys.npy')}"), _Table(counts, offsets)
 
     # -- reading ---------------------------------------------------------------------------------
-    def check_frame(self, sequence: int, index: int, frame: Frame) -> bool:
+    def check_frame(self, sequence: int, index: int, frame: Callable[[], Frame]) -> bool:
         """Whether the store holds frame ``(sequence, index)``; ``MessageStoreError`` if it holds it and
-        its truth digest differs from ``frame``'s (checked once per frame)."""
+        its truth digest differs from ``frame()``'s (checked once per frame: ``frame`` is called only then)."""
         key = (sequence, index)
         if key in self._frames_checked:
             return True
         row = self._frame_rows.get(key)
         if row is None:
             return False
-        if frame_digest(frame) != self._frame_digests[row].tobytes():
+        if frame_digest(frame()) != self._frame_digests[row].tobytes():
             raise MessageStoreError(f"message store {self.root}: frame {sequence}/{index} is not the frame this env plays "
                                     "(its objects, agents or poses differ: the world generator changed since the "
                                     "build; rebuild the store)")

@@ -26,6 +26,7 @@ settings (:meth:`MessageCache.fingerprint`, each model's card digest) is refused
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,7 +46,7 @@ from hydra_env.perception.grid import base_frame_points, crop_to_range
 from hydra_env.perception.types import ModelInfo
 from hydra_env.runtime import HEAP_SLACK, HeapTrimmer
 
-__all__ = ["OFFHEAP_MIN_BYTES", "STAGE1_ENTRIES", "Member", "MessageCache", "ScanProducts"]
+__all__ = ["OFFHEAP_MIN_BYTES", "STAGE1_ENTRIES", "Member", "MessageCache", "ScanProducts", "message_cache_settings"]
 
 STAGE1_ENTRIES = 1024
 """Stage-1 results kept (a few kB each, in their own LRU: noisy poses miss, and their entries must
@@ -55,6 +56,9 @@ OFFHEAP_MIN_BYTES = 256 * 2**10
 """Cached arrays at least this large get a memory map of their own (feature maps, point clouds,
 adapted maps: 0.3-8 MB); smaller ones (boxes, hit counts, truth) stay in the heap, where they are
 too small to fragment it."""
+
+_STAT_NAMES = {"hit_counts": "hits", "message": "message", "local_decoding": "local", "confidence": "confidence"}
+"""The store's products by method name, and the name its ``stats`` count them under."""
 
 Member = tuple[int, str, str]
 """An intermediate collaborator of stage 1: ``(agent index, model, domain)``."""
@@ -120,9 +124,22 @@ class MessageCache:
             score_threshold=self.score_threshold, crop_grid=asdict(self.ego_info.feature_grid),
             aligners=tuple((n, aligner_card(n, self.zoo_dir).sha256) for n in self.aligner_names))
 
-    def _stored_frame(self, sequence: int, index: int) -> bool:
-        """Whether the store holds frame ``(sequence, index)`` (its truth checked against the env's once)."""
-        return self.store is not None and self.store.check_frame(sequence, index, self.frame(sequence, index))
+    @property
+    def settings(self) -> dict[str, Any]:
+        """What this cache computes from beside its frame source (:func:`message_cache_settings` of the
+        config that would build it): envs whose configs give the same settings may share it."""
+        return {"ego_model": self.ego_info.name, "zoo_dir": self.zoo_dir, "score_threshold": self.score_threshold,
+                "feature_aligners": self.aligner_names, "message_store": self.store_path, "device": str(self.device)}
+
+    def _stored(self, kind: str, sequence: int, index: int, *key: Any) -> Any:
+        """The store's ``kind`` product (``hit_counts``, ``message``, ``local_decoding``, ``confidence``)
+        of frame ``(sequence, index)`` and ``key``, counted as a hit or miss; None without a store, for a
+        frame it does not hold (its truth checked against the env's once) or a row it lacks."""
+        if self.store is None or not self.store.check_frame(sequence, index, lambda: self.frame(sequence, index)):
+            return None
+        stored = getattr(self.store, kind)(sequence, index, *key)
+        self.store.stats.count(_STAT_NAMES[kind], stored is not None)
+        return stored
 
     def _after_miss(self) -> None:
         """Trim the heap if the memory outside both caches has crept up (see ``heap_trimmer``)."""
@@ -168,11 +185,9 @@ class MessageCache:
 
     def hit_counts(self, sequence: int, index: int, agent_index: int, domain: str) -> np.ndarray:
         """``(N,)`` points of the scan on each object of the frame (object order of the frame)."""
-        if self._stored_frame(sequence, index):
-            stored = self.store.hit_counts(sequence, index, agent_index, domain)  # type: ignore[union-attr]
-            self.store.stats.count("hits", stored is not None)  # type: ignore[union-attr]
-            if stored is not None:
-                return stored
+        stored = self._stored("hit_counts", sequence, index, agent_index, domain)
+        if stored is not None:
+            return stored
         return self.scan(sequence, index, agent_index, domain).hit_counts
 
     @torch.no_grad()
@@ -183,11 +198,9 @@ class MessageCache:
             features = det.encode(self.points(sequence, index, agent_index, domain))
             return Message(features, det.decode(features, self.score_threshold), det.info)
 
-        if self._stored_frame(sequence, index):
-            stored = self.store.message(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
-            self.store.stats.count("message", stored is not None)  # type: ignore[union-attr]
-            if stored is not None:
-                return Message(stored[0], stored[1], self.model_info(model))
+        stored = self._stored("message", sequence, index, agent_index, model, domain)
+        if stored is not None:
+            return Message(stored[0], stored[1], self.model_info(model))
         return self.cache.get(("message", sequence, index, agent_index, model, domain), compute)
 
     @torch.no_grad()
@@ -201,11 +214,9 @@ class MessageCache:
             msg = self.message(sequence, index, agent_index, model, domain)
             return self.collaborative.local_decode(msg.features, msg.info, self.score_threshold)
 
-        if self._stored_frame(sequence, index):
-            stored = self.store.local_decoding(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
-            self.store.stats.count("local", stored is not None)  # type: ignore[union-attr]
-            if stored is not None:
-                return stored
+        stored = self._stored("local_decoding", sequence, index, agent_index, model, domain)
+        if stored is not None:
+            return stored
         return self.cache.get(("local", sequence, index, agent_index, model, domain), compute)
 
     @torch.no_grad()
@@ -215,11 +226,9 @@ class MessageCache:
             msg = self.message(sequence, index, agent_index, model, domain)
             return self.model(model).confidence(msg.features)
 
-        if self._stored_frame(sequence, index):
-            stored = self.store.confidence(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
-            self.store.stats.count("confidence", stored is not None)  # type: ignore[union-attr]
-            if stored is not None:
-                return stored
+        stored = self._stored("confidence", sequence, index, agent_index, model, domain)
+        if stored is not None:
+            return stored
         return self.cache.get(("confidence", sequence, index, agent_index, model, domain), compute)
 
     @torch.no_grad()
@@ -315,6 +324,14 @@ class MessageCache:
         if codecs is not None:
             key += (codecs,)
         return self.stage1_cache.get(key, fuse)
+
+
+def message_cache_settings(config: Any) -> dict[str, Any]:
+    """The settings of the ``MessageCache`` an env of ``config`` (an ``EnvConfig``) builds, as
+    :attr:`MessageCache.settings` names them: the one list of what a shared cache must match."""
+    return {"ego_model": config.ego_model, "zoo_dir": config.zoo_dir, "score_threshold": config.score_threshold,
+            "feature_aligners": tuple(config.feature_aligners), "message_store": config.message_store,
+            "device": config.device}
 
 
 def _refuse_confidence(codec: Codec, model: str) -> None:

@@ -138,7 +138,7 @@ from hydra_env.data.frame import Frame, FrameSource
 from hydra_env.data.synthetic import SyntheticDataset
 from hydra_env.env.churn import Churn
 from hydra_env.env.links import CommTotals, EnvLinks, Transmission, message_size
-from hydra_env.env.messages import Member, MessageCache
+from hydra_env.env.messages import Member, MessageCache, message_cache_settings
 from hydra_env.env.pipeline import FusionPipeline, FusionRequest, PhaseTimer, PoseFilters, Routed
 from hydra_env.env.reward import GroundTruth, StepScore, ground_truth, score_step
 from hydra_env.env.spaces import (EGO_MASK_SIZE, SMOOTHING_CHOICES, action_space_collaborator, action_space_ego,
@@ -761,14 +761,13 @@ def _check_arguments(config: Any, source: Any, render_mode: Any, seed: Any) -> N
 
 def _check_shared_messages(messages: MessageCache, config: EnvConfig, source: FrameSource) -> None:
     """``ValueError`` unless a message cache handed in (``messages=``, shared by envs that play the same
-    frames: the bench's policies) computes exactly what this env's own would: same source, ego model,
-    zoo, score threshold, aligners and message store."""
-    mine = (source, config.ego_model, config.zoo_dir, config.score_threshold, tuple(config.feature_aligners),
-            config.message_store, config.device)
-    theirs = (messages.source, messages.ego_info.name, messages.zoo_dir, messages.score_threshold,
-              messages.aligner_names, messages.store_path, str(messages.device))
-    names = ("source", "ego_model", "zoo_dir", "score_threshold", "feature_aligners", "message_store", "device")
-    for name, a, b in zip(names, mine, theirs):
+    frames: the bench's policies) computes exactly what this env's own would: the same source and
+    :func:`~hydra_env.env.messages.message_cache_settings` (ego model, zoo, score threshold, aligners,
+    message store, device)."""
+    mine = {"source": source, **message_cache_settings(config)}
+    theirs = {"source": messages.source, **messages.settings}
+    for name, a in mine.items():
+        b = theirs[name]
         if a is not b and a != b:
             raise ValueError(f"HydraParallelEnv: the shared message cache has {name} {b!r}, this env {a!r}")
 
