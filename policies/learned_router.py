@@ -17,7 +17,9 @@ refuses an env whose routes or observation differ (:class:`RouterEnvMismatch`). 
 parameters and ``comm_cost`` are recorded, not enforced: the benchmark scores one router across
 links, and the reward's price does not change what the router observes. A card without ``env``
 (``router-churn``) is today's 3-route router with no link. ``LearnedRouter.load(COMM_CHECKPOINT)``
-loads the shipped comm router ``policies/weights/router-comm``.
+loads the shipped comm router ``policies/weights/router-comm``. A card's ``slot_features`` names
+its observation's columns: today's (``"basic"``) or with the ego-relative ones (``"relative"``,
+``train_router --features relative``); the router builds the view its card names.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from hydra_env import EGO, Alignment, Route
-from hydra_env.env.router_features import EGO_FEATURES, SLOT_FEATURES, RouterObservation
+from hydra_env.env.router_features import EGO_FEATURES, FEATURE_SETS, RouterObservation
 from hydra_env.env.slots import SlotAssigner
 from hydra_env.perception.zoo import ZooError, card_sha256, check_state_dict, read_bytes, write_atomic
 from policies.base import check_flag, describe_value
@@ -79,11 +81,17 @@ class RouterCard:
 
     @classmethod
     def new(cls, slots: int, net_arch: tuple[int, ...], smoothing: bool, training: dict[str, Any],
-            results: dict[str, Any], env: dict[str, Any] | None = None) -> RouterCard:
-        """The card of a router trained now, on this hydra_env's feature set (``env``:
-        :func:`env_signature` of its training env; None: today's plain env)."""
-        return cls(slots, tuple(net_arch), smoothing, SLOT_FEATURES, EGO_FEATURES, training, results,
+            results: dict[str, Any], env: dict[str, Any] | None = None, features: str = "basic") -> RouterCard:
+        """The card of a router trained now, on this hydra_env's feature set ``features``
+        (:data:`~hydra_env.env.router_features.FEATURE_SETS`; ``env``: :func:`env_signature` of its
+        training env; None: today's plain env)."""
+        return cls(slots, tuple(net_arch), smoothing, FEATURE_SETS[features], EGO_FEATURES, training, results,
                    dict(PLAIN_ENV) if env is None else dict(env))
+
+    @property
+    def features(self) -> str:
+        """The name of the card's slot-feature set (``"basic"`` or ``"relative"``)."""
+        return next(name for name, columns in FEATURE_SETS.items() if columns == self.slot_features)
 
     @property
     def routes(self) -> int:
@@ -102,13 +110,14 @@ class RouterCard:
         return plain if self.env == PLAIN_ENV else {**plain, "env": self.env}
 
 
-def build_policy(slots: int, net_arch: tuple[int, ...], routes: int = len(Route), route_bytes: bool = False) -> Any:
+def build_policy(slots: int, net_arch: tuple[int, ...], routes: int = len(Route), route_bytes: bool = False,
+                 features: str = "basic") -> Any:
     """A fresh SB3 ``MultiInputActorCriticPolicy`` for the router's spaces (weights to be loaded)."""
     import torch
     from gymnasium import spaces
     from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 
-    view = RouterObservation(slots, 1, 1.0, routes, route_bytes)
+    view = RouterObservation(slots, 1, 1.0, routes, route_bytes, features)
     routes_and_alignment = np.r_[np.full(slots, routes), len(Alignment)]
     return MultiInputActorCriticPolicy(view.space(), spaces.MultiDiscrete(routes_and_alignment),
                                        lambda _: 0.0, net_arch=list(net_arch), activation_fn=torch.nn.Tanh)
@@ -208,9 +217,10 @@ def _parse_card(raw: dict[str, Any], path: Path) -> RouterCard:
                       _field(raw, "training", (dict,), path) if "training" in raw else {},
                       _field(raw, "results", (dict,), path) if "results" in raw else {},
                       _parse_env(raw, path))
-    if card.slot_features != SLOT_FEATURES or card.ego_features != EGO_FEATURES:
+    if card.slot_features not in FEATURE_SETS.values() or card.ego_features != EGO_FEATURES:
+        sets = " or ".join(str(list(c)) for c in FEATURE_SETS.values())
         raise RouterCheckpointError(f"router checkpoint {path} was trained on features {list(card.slot_features)} + "
-                                    f"{list(card.ego_features)}; this hydra_env computes {list(SLOT_FEATURES)} + "
+                                    f"{list(card.ego_features)}; this hydra_env computes {sets} + "
                                     f"{list(EGO_FEATURES)}: retrain it (python -m policies.train_router)")
     return card
 
@@ -285,7 +295,7 @@ def load_checkpoint(path: str | Path = DEFAULT_CHECKPOINT) -> tuple[Any, RouterC
     if not isinstance(raw, dict):
         raise RouterCheckpointError(f"router checkpoint card must be a JSON object; got {type(raw).__name__}: {meta}")
     card = _parse_card(raw, meta)
-    policy = build_policy(card.slots, card.net_arch, card.routes, card.route_bytes)
+    policy = build_policy(card.slots, card.net_arch, card.routes, card.route_bytes, card.features)
     state = _tensors(data, weights)
     try:
         check_state_dict(policy.state_dict(), state, weights, error=RouterCheckpointError)
@@ -332,7 +342,7 @@ class LearnedRouter:
         base = getattr(env, "unwrapped", env)
         _check_env(self.card, base.config, str(self.path))
         self.assigner.reset()
-        self.view = RouterObservation.for_env(base, self.slots)
+        self.view = RouterObservation.for_env(base, self.slots, self.card.features)
         self._codecs = tuple(base.config.feature_codecs)
         self._last = {}
 

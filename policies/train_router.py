@@ -42,6 +42,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
 
 from hydra_env.cli.help import DefaultsHelpFormatter, flag_text, strip_rst
+from hydra_env.env.router_features import FEATURE_SETS
 from policies.learned_router import DEFAULT_CHECKPOINT, RouterCard, save_checkpoint
 
 __all__ = ["TrainRouterArgs", "evaluate_router", "main", "make_router_env", "train_router"]
@@ -86,6 +87,7 @@ class TrainRouterArgs:
     comm_cost: float = 0.0  # lambda: reward = AP - comm_cost x Mbit received (needs a link)
     vector: str = "hydra"  # "hydra": hydra_env's CentralRouterVectorEnv under SB3 (policies/sb3_vector.py); "sb3": SB3's own SubprocVecEnv / DummyVecEnv (the same transitions, tested)
     message_store: str = ""  # a message store of the training world (hydra-env cache build; "": none, computed)
+    features: str = "basic"  # the router's slot columns: "basic" (today's) or "relative" (+ view overlap, boxes the ego lacks, matched-centre offset; RouterObservation)
     device: str = "cpu"  # where the envs' models run (EnvConfig.device: cpu, cuda, cuda:N; PPO's small MLP stays on the CPU)
     save_every: int = 2048  # env steps between checkpoint + resume-file writes (0: only at the end)
     resume: bool = False  # continue from <log>/resume.zip (written every save_every steps)
@@ -148,7 +150,8 @@ def make_router_env(args: TrainRouterArgs, rank: int) -> Callable[[], Any]:
         torch.set_num_threads(args.threads)
         noise = args.pose_noises[rank % len(args.pose_noises)]
         preset = args.presets[rank % len(args.presets)] if args.presets else args.preset
-        env = CentralRouterEnv(slots=args.slots, smoothing=args.smoothing, config=_env_config(args, noise, preset))
+        env = CentralRouterEnv(slots=args.slots, smoothing=args.smoothing, config=_env_config(args, noise, preset),
+                               features=args.features)
         return Monitor(env)
 
     return build
@@ -203,7 +206,8 @@ def _training_vec_env(args: TrainRouterArgs) -> Any:
     for rank in range(args.n_envs):
         noise = args.pose_noises[rank % len(args.pose_noises)]
         preset = args.presets[rank % len(args.presets)] if args.presets else args.preset
-        per_env.append({"slots": args.slots, "smoothing": args.smoothing, "config": _env_config(args, noise, preset)})
+        per_env.append({"slots": args.slots, "smoothing": args.smoothing, "config": _env_config(args, noise, preset),
+                        "features": args.features})
     mode = "async" if args.subproc and args.n_envs > 1 else "sync"
     inner = CentralRouterVectorEnv(args.n_envs, mode=mode, autoreset_mode="SameStep", env_kwargs=per_env,
                                    threads=args.threads)
@@ -342,6 +346,8 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument(flag, default=default, help=help_)
         elif f.name == "vector":
             p.add_argument(flag, choices=("hydra", "sb3"), default=default, help=help_)
+        elif f.name == "features":
+            p.add_argument(flag, choices=tuple(FEATURE_SETS), default=default, help=help_)
         else:
             p.add_argument(flag, type=type(default), default=default, help=help_)
     return p
@@ -363,7 +369,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def save(model: Any, summary: dict[str, Any]) -> tuple[Path, Path]:
         card = RouterCard.new(args.slots, tuple(args.net_arch), args.smoothing, {"command": command, **fields},
-                              summary, env)
+                              summary, env, args.features)
         return save_checkpoint(model.policy, card, args.out)
 
     model, summary = train_router(args, save)

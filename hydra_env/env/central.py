@@ -14,7 +14,9 @@ slot (its ``action_mask`` bits are 0): Gymnasium's contract is that every elemen
 ``MultiDiscrete`` action space is a valid action, and unmasked learners (SB3's PPO) sample such
 actions, so by default the route is replaced by DROP and *reported*: ``info["masked_slots"]`` lists
 the slots whose route was replaced (empty when none). ``strict_mask=True`` raises ``ValueError``
-instead. Observations are fresh copies each call; ``step`` before ``reset`` raises ``RuntimeError``.
+instead. ``features="relative"`` (issue 30) widens each slot row with the ego-relative columns of
+:data:`~hydra_env.env.router_features.RELATIVE_FEATURES` (view overlap, boxes the ego lacks, the
+matched boxes' centre offset); the default ``"basic"`` is today's observation. Observations are fresh copies each call; ``step`` before ``reset`` raises ``RuntimeError``.
 Under links that cost (issue 29) the route count follows the base env's collaborator action space:
 with ``EnvConfig.feature_codecs`` each slot has ``3 + len(feature_codecs)`` routes (``3 + i``:
 INTERMEDIATE through codec ``i``), the observation gains ``route_kbit`` when the env observes route
@@ -35,7 +37,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from hydra_env.env.router_features import RouterObservation
+from hydra_env.env.router_features import FEATURE_SETS, RouterObservation
 from hydra_env.env.spaces import copy_tree
 from hydra_env.env.types import EGO, Alignment, Route
 from hydra_env.env.wrappers import FixedSlots, slot_name
@@ -58,7 +60,7 @@ class CentralRouterEnv(gym.Env):
 
     def __init__(self, preset: str = "churn", slots: int = 4, pose_noise: float = 0.0, smoothing: bool = False,
                  render_mode: str | None = None, config: Any = None, source: Any = None, strict_mask: bool = False,
-                 **overrides: Any) -> None:
+                 features: str = "basic", **overrides: Any) -> None:
         from hydra_env.env.factory import make_parallel_env
 
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -66,6 +68,8 @@ class CentralRouterEnv(gym.Env):
         for name, flag in (("smoothing", smoothing), ("strict_mask", strict_mask)):
             if not isinstance(flag, (bool, np.bool_)):
                 raise ValueError(f"CentralRouterEnv: {name} must be a bool; got {flag!r}")
+        if not isinstance(features, str) or features not in FEATURE_SETS:
+            raise ValueError(f"CentralRouterEnv: features must be one of {sorted(FEATURE_SETS)}; got {features!r}")
         self.render_mode = render_mode
         self.strict_mask = bool(strict_mask)
         base = make_parallel_env(  # a full config holds its own preset (pose_noise still must not be given)
@@ -74,7 +78,8 @@ class CentralRouterEnv(gym.Env):
         self.parallel = FixedSlots(base, slots)
         self.slots = slots
         self.smoothing = bool(smoothing)
-        self.view = RouterObservation.for_env(base, slots)
+        self.features = features
+        self.view = RouterObservation.for_env(base, slots, features)
         self.routes = self.view.routes
         self.observation_space = self.view.space()
         self.action_space = spaces.MultiDiscrete(np.array([self.routes] * slots + [len(Alignment)], dtype=np.int64))

@@ -12,6 +12,15 @@ Under links that cost (an env with ``EnvConfig.observe_route_bytes``, issue 29) 
 carries each slot's route sizes, log-scaled (:func:`route_size_features`, key ``route_kbit``), and
 each slot's route bits come from the collaborator's own ``action_mask`` (what the receive budget
 cannot carry); an env without them builds today's observation exactly.
+
+An opt-in view (``features="relative"``, :data:`RELATIVE_FEATURES`, issue 30) adds what the slot
+features lack and a per-frame oracle exploits: how the collaborator's boxes, placed in the ego frame
+with the pose it *reports*, sit against the ego's own boxes. Matched one-to-one on centre distance
+(gate :data:`RELATIVE_GATE_M`), that gives the share of the ego's boxes it also sees (view overlap),
+the share and mean score of its boxes the ego lacks (what it adds, or its false positives), and the
+systematic offset and spread of the matched centres: under pose noise, the offset is an estimate of
+this frame's pose error (AG-PGO corrects a LATE agent's pose; an INTERMEDIATE map keeps it). Still
+observation only: reported poses and boxes, no truth. The default view (``"basic"``) is today's.
 """
 
 from __future__ import annotations
@@ -27,10 +36,12 @@ from scipy.optimize import linear_sum_assignment
 from hydra_env.env.slots import SlotState
 from hydra_env.env.types import Alignment, Route
 from hydra_env.geometry.iou import bev_iou
+from hydra_env.geometry.transforms import transform_boxes
 from hydra_env.perception.types import ARCHITECTURES
 
-__all__ = ["AGE_SCALE", "EGO_FEATURES", "KBIT_DECADES", "MATCH_IOU", "SLOT_FEATURES", "RouterObservation",
-           "ego_features", "route_size_features", "slot_features"]
+__all__ = ["AGE_SCALE", "EGO_FEATURES", "FEATURE_SETS", "KBIT_DECADES", "MATCH_IOU", "OFFSET_SCALE_M", "OFFSET_MIN_SCORE",
+           "RELATIVE_FEATURES", "RELATIVE_GATE_M", "SLOT_FEATURES", "RouterObservation", "ego_features", "relative_features",
+           "route_size_features", "slot_features"]
 
 SLOT_FEATURES: tuple[str, ...] = (
     "active", "fresh", "age", "own_count", "local_count", "own_mean_score", "local_mean_score",
@@ -38,6 +49,14 @@ SLOT_FEATURES: tuple[str, ...] = (
     *(f"arch_{a}" for a in ARCHITECTURES),
 )
 """Names of the per-slot feature columns (an empty slot is all zeros)."""
+
+RELATIVE_FEATURES: tuple[str, ...] = (
+    "view_overlap", "novel_fraction", "novel_mean_score", "pose_offset", "offset_spread",
+)
+"""Names of the opt-in ego-relative columns (:func:`relative_features`), after :data:`SLOT_FEATURES`."""
+
+FEATURE_SETS: dict[str, tuple[str, ...]] = {"basic": SLOT_FEATURES, "relative": (*SLOT_FEATURES, *RELATIVE_FEATURES)}
+"""The per-slot column sets a :class:`RouterObservation` can build, by name (``"basic"``: today's)."""
 
 EGO_FEATURES: tuple[str, ...] = ("ego_count", "present_fraction")
 """Names of the ego feature entries."""
@@ -52,6 +71,19 @@ is about 10-30 kbit, the dense map 29.5 Mbit)."""
 
 MATCH_IOU = 0.3
 """BEV IoU at which a local-decoding box counts as reproducing one of the agent's own boxes."""
+
+
+RELATIVE_GATE_M = 2.0
+"""Centre distance (metres) within which a collaborator's box, in the ego frame, matches an ego box:
+wide enough for sigma 0.4 m pose noise plus detector error, narrow against neighbouring cars."""
+
+OFFSET_MIN_SCORE = 0.5
+"""Both boxes of a matched pair must score at least this to enter ``pose_offset`` / ``offset_spread``:
+on a sigma 0.4 world the confident pairs' mean offset tracks the true translation error far better
+(correlation 0.86 over 135 agent-frames) than all pairs' (0.70), whose low-score boxes are noisy."""
+
+OFFSET_SCALE_M = 2.0
+"""Metres of centre offset that map ``pose_offset`` and ``offset_spread`` to 1 (the gate)."""
 
 
 def _boxes(obs: Mapping[str, Any], prefix: str) -> tuple[np.ndarray, np.ndarray]:
@@ -86,6 +118,42 @@ def slot_features(obs: Mapping[str, Any], *, fresh: bool, age: int, max_boxes: i
     return np.clip(f, 0.0, 1.0).astype(np.float32)
 
 
+def relative_features(obs: Mapping[str, Any], ego_obs: Mapping[str, Any]) -> np.ndarray:
+    """The :data:`RELATIVE_FEATURES` vector (float32, each in [0, 1]) of one live collaborator: its
+    boxes placed in the ego frame by its reported ``pose`` and matched one-to-one (Hungarian on centre
+    distance, pairs farther than :data:`RELATIVE_GATE_M` unmatched) to the ego's own ``detections``.
+
+    ``view_overlap`` matched / ego boxes; ``novel_fraction`` unmatched / its boxes and
+    ``novel_mean_score`` their mean score; ``pose_offset`` the norm of the mean matched centre offset
+    and ``offset_spread`` the mean distance of the offsets from that mean, over :data:`OFFSET_SCALE_M`,
+    both over the matched pairs whose two scores reach :data:`OFFSET_MIN_SCORE` (0 when none do).
+    """
+    own, own_s = _boxes(obs, "detections")
+    ego, ego_s = _boxes(ego_obs, "detections")
+    if not len(own):
+        return np.zeros(len(RELATIVE_FEATURES), dtype=np.float32)
+    placed = transform_boxes(own, np.asarray(obs["pose"], dtype=np.float64))
+    novel = np.ones(len(own), dtype=bool)
+    overlap = offset = spread = 0.0
+    if len(ego):
+        delta = placed[:, None, :2] - ego[None, :, :2]  # (own, ego, 2)
+        dist = np.hypot(delta[..., 0], delta[..., 1])
+        rows, cols = linear_sum_assignment(np.where(dist <= RELATIVE_GATE_M, dist, 1e6))  # gated pairs first
+        ok = dist[rows, cols] <= RELATIVE_GATE_M
+        rows, cols = rows[ok], cols[ok]
+        if len(rows):
+            novel[rows] = False
+            overlap = len(rows) / len(ego)
+            sure = (own_s[rows] >= OFFSET_MIN_SCORE) & (ego_s[cols] >= OFFSET_MIN_SCORE)
+            if sure.any():
+                d = delta[rows[sure], cols[sure]]
+                mean = d.mean(axis=0)
+                offset = float(np.hypot(*mean)) / OFFSET_SCALE_M
+                spread = float(np.hypot(*(d - mean).T).mean()) / OFFSET_SCALE_M
+    f = np.array([overlap, novel.mean(), own_s[novel].mean() if novel.any() else 0.0, offset, spread])
+    return np.clip(f, 0.0, 1.0).astype(np.float32)
+
+
 def route_size_features(route_bytes: Any) -> np.ndarray:
     """Each route's message size as ``log10(1 + kbit) / KBIT_DECADES`` in [0, 1] (float32): sizes span
     four decades, so a log scale keeps a box message and a sparse map apart."""
@@ -109,7 +177,8 @@ class RouterObservation:
     ``(len(EGO_FEATURES),)`` and ``action_mask`` ``MultiBinary(routes * slots + 3)``: ``routes``
     bits per slot (only DROP for an empty slot; else the collaborator's own mask), then the three
     alignment choices. With ``route_bytes``, ``route_kbit`` ``(slots, routes)``: each slot's route
-    sizes (:func:`route_size_features`; zeros for an empty slot).
+    sizes (:func:`route_size_features`; zeros for an empty slot). ``features`` names the slot
+    columns (:data:`FEATURE_SETS`): ``"basic"`` today's, ``"relative"`` with the ego-relative ones.
     """
 
     slots: int
@@ -117,12 +186,23 @@ class RouterObservation:
     comm_range: float
     routes: int = len(Route)
     route_bytes: bool = False
+    features: str = "basic"
+
+    def __post_init__(self) -> None:
+        if self.features not in FEATURE_SETS:
+            raise ValueError(f"RouterObservation: features must be one of {sorted(FEATURE_SETS)}; got {self.features!r}")
 
     @classmethod
-    def for_env(cls, env: Any, slots: int) -> RouterObservation:
+    def for_env(cls, env: Any, slots: int, features: str = "basic") -> RouterObservation:
         """Constants from a :class:`~hydra_env.env.parallel_env.HydraParallelEnv`'s config and spaces."""
         routes = len(Route) + len(env.config.feature_codecs)
-        return cls(slots, env.config.max_boxes, float(env.config.comm_range), routes, bool(env.config.observe_route_bytes))
+        return cls(slots, env.config.max_boxes, float(env.config.comm_range), routes, bool(env.config.observe_route_bytes),
+                   features)
+
+    @property
+    def slot_columns(self) -> tuple[str, ...]:
+        """Names of the ``slots`` table's columns."""
+        return FEATURE_SETS[self.features]
 
     def _mask_size(self) -> int:
         """Length of ``action_mask``: the routes of every slot, then the alignments."""
@@ -131,7 +211,7 @@ class RouterObservation:
     def space(self) -> spaces.Dict:
         """The ``Dict`` space of :meth:`build`'s observations."""
         keys: dict[str, spaces.Space] = {
-            "slots": spaces.Box(0.0, 1.0, (self.slots, len(SLOT_FEATURES)), np.float32),
+            "slots": spaces.Box(0.0, 1.0, (self.slots, len(self.slot_columns)), np.float32),
             "present": spaces.MultiBinary(self.slots),
             "ego": spaces.Box(0.0, 1.0, (len(EGO_FEATURES),), np.float32),
             "action_mask": spaces.MultiBinary(self._mask_size()),
@@ -143,7 +223,8 @@ class RouterObservation:
     def build(self, ego_obs: Mapping[str, Any], collaborators: Mapping[str, Mapping[str, Any]],
               state: SlotState) -> dict[str, np.ndarray]:
         """The observation of one frame: ``collaborators`` maps live ids to their observations."""
-        table = np.zeros((self.slots, len(SLOT_FEATURES)), dtype=np.float32)
+        table = np.zeros((self.slots, len(self.slot_columns)), dtype=np.float32)
+        relative = self.features == "relative"
         present = np.zeros(self.slots, dtype=np.int8)
         mask = np.ones(self._mask_size(), dtype=np.int8)
         sizes = np.zeros((self.slots, self.routes), dtype=np.float32)
@@ -153,8 +234,10 @@ class RouterObservation:
                 mask[routes * i + 1:routes * (i + 1)] = 0  # an empty slot: only DROP
                 continue
             obs = collaborators[agent]
-            table[i] = slot_features(obs, fresh=state.fresh[i], age=state.age[i],
-                                     max_boxes=self.max_boxes, comm_range=self.comm_range)
+            table[i, :len(SLOT_FEATURES)] = slot_features(obs, fresh=state.fresh[i], age=state.age[i],
+                                                          max_boxes=self.max_boxes, comm_range=self.comm_range)
+            if relative:
+                table[i, len(SLOT_FEATURES):] = relative_features(obs, ego_obs)
             present[i] = 1
             if "action_mask" in obs:  # the env's own route mask (a receive budget masks routes)
                 mask[routes * i:routes * (i + 1)] = self._slot_mask(obs["action_mask"])
