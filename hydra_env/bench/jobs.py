@@ -247,7 +247,12 @@ def job_envs(job: Job, cache_mb: float | None = None, memory_mb: float = WORKER_
     made by the first of them with ``cache_mb`` MB, by default the share of ``memory_mb`` that
     :func:`cache_sizes` gives it (a job or policy that sets ``cache_mb`` keeps its own); envs of
     equal datasets share one frame source. Why: lockstep play (:func:`run_job`) then computes each
-    frame's messages once per cache instead of once per policy, and the models load once per cache."""
+    frame's messages once per cache instead of once per policy, and the models load once per cache.
+    A cache of other aligners or another ego model (``heal``, ``e2e``) takes its scans and detector
+    messages from the first cache that can serve them (``MessageCache(products=)``): each scan is
+    ray-cast and encoded once per job."""
+    from hydra_env.env.messages import cache_for_config, serves_products
+
     recorded = _job_source(job)
     sources: list[tuple[Any, Any]] = []  # (dataset config, source): DatasetConfig need not hash
     plan = []
@@ -263,7 +268,12 @@ def job_envs(job: Job, cache_mb: float | None = None, memory_mb: float = WORKER_
     caches: dict[tuple[Any, ...], Any] = {}
     envs = []
     for spec, _, source, key in plan:
-        env = _make_env(_env_config(job, spec.env, sizes[key], recorded), source, caches.get(key))
+        cfg = _env_config(job, spec.env, sizes[key], recorded)
+        messages = caches.get(key)
+        if messages is None:  # a new cache: its scans and messages from an earlier one where it can
+            products = next((c for c in caches.values() if serves_products(c, cfg, source)), None)
+            messages = None if products is None else cache_for_config(cfg, source, products)
+        env = _make_env(cfg, source, messages)
         caches.setdefault(key, env.messages)
         envs.append(env)
     return envs

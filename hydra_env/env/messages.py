@@ -21,6 +21,12 @@ confidences and hit counts are read from it first: maps as zero-copy views of it
 files, outside the LRU (the page cache holds them). What it lacks is computed as without it, and
 counted in ``store.stats``; the values are the same either way, bit for bit. A store built for other
 settings (:meth:`MessageCache.fingerprint`, each model's card digest) is refused on construction.
+
+With ``products=`` another cache (same frame source, zoo, score threshold, crop grid, device and
+store) serves this one's truths, scans, hit counts, detector messages and confidences: what does not
+depend on the ego's model or aligners. A bench job's ``heal`` and ``e2e`` envs (other aligners, another
+ego model) then ray-cast and encode each scan once with the plain cache instead of once per cache;
+their own local decodings, aligned or adapted maps and stage-1 results stay their own.
 """
 
 from __future__ import annotations
@@ -46,7 +52,8 @@ from hydra_env.perception.grid import base_frame_points, crop_to_range
 from hydra_env.perception.types import ModelInfo
 from hydra_env.runtime import HEAP_SLACK, HeapTrimmer
 
-__all__ = ["OFFHEAP_MIN_BYTES", "STAGE1_ENTRIES", "Member", "MessageCache", "ScanProducts", "message_cache_settings"]
+__all__ = ["OFFHEAP_MIN_BYTES", "STAGE1_ENTRIES", "Member", "MessageCache", "ScanProducts", "cache_for_config",
+           "message_cache_settings", "serves_products"]
 
 STAGE1_ENTRIES = 1024
 """Stage-1 results kept (a few kB each, in their own LRU: noisy poses miss, and their entries must
@@ -90,7 +97,7 @@ class MessageCache:
     def __init__(self, source: FrameSource, ego_model: str = "pp-d0-s0", cache_entries: int = 4096,
                  zoo_dir: str | None = None, score_threshold: float = 0.1, cache_mb: float | None = 1024.0,
                  heap_slack: int | None = HEAP_SLACK, aligners: Sequence[str] = (), store: str | None = None,
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", products: MessageCache | None = None) -> None:
         self.source = source
         self.zoo_dir = zoo_dir
         self.score_threshold = score_threshold
@@ -108,8 +115,17 @@ class MessageCache:
         self.stage1_cache = LRUCache(min(cache_entries, STAGE1_ENTRIES), offheap_min_bytes=OFFHEAP_MIN_BYTES,
                                      on_miss=self._after_miss)
         self.store: MessageStore | None = None
+        self.products: MessageCache | None = None
+        if products is not None:
+            _check_products(self, products)
+            self.products = products
         if store is not None:
             self.store = MessageStore(store, self.fingerprint(), lambda name: zoo.card(name, zoo_dir).sha256)
+
+    def _shares_message(self, model: str) -> bool:
+        """Whether ``products`` serves ``model``'s messages: every model but this cache's own ego model,
+        unless that is the products cache's ego model too (the same detector weights)."""
+        return self.products is not None and (model != self.ego_info.name or model == self.products.ego_info.name)
 
     def fingerprint(self) -> StoreFingerprint:
         """What a message store must have been built for to serve this cache: the frame source, the ego
@@ -164,10 +180,14 @@ class MessageCache:
     # -- per frame --------------------------------------------------------------------------
     def frame(self, sequence: int, index: int) -> Frame:
         """Objects, agents and true poses of a frame (no scans: the source's ``truth``)."""
+        if self.products is not None:
+            return self.products.frame(sequence, index)
         return self.cache.get(("truth", sequence, index), lambda: self.source.truth(sequence, index))
 
     def scan(self, sequence: int, index: int, agent_index: int, domain: str) -> ScanProducts:
         """Points and hit counts of the agent's ``domain`` scan, from one ray cast."""
+        if self.products is not None:
+            return self.products.scan(sequence, index, agent_index, domain)
         return self.cache.get(("scan", sequence, index, agent_index, domain),
                               lambda: self._cast(sequence, index, agent_index, domain))
 
@@ -185,6 +205,8 @@ class MessageCache:
 
     def hit_counts(self, sequence: int, index: int, agent_index: int, domain: str) -> np.ndarray:
         """``(N,)`` points of the scan on each object of the frame (object order of the frame)."""
+        if self.products is not None:
+            return self.products.hit_counts(sequence, index, agent_index, domain)
         stored = self._stored("hit_counts", sequence, index, agent_index, domain)
         if stored is not None:
             return stored
@@ -193,6 +215,9 @@ class MessageCache:
     @torch.no_grad()
     def message(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> Message:
         """The message of the agent running ``model`` on its ``domain`` scan."""
+        if self._shares_message(model):
+            return self.products.message(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
+
         def compute() -> Message:
             det = self.model(model)
             features = det.encode(self.points(sequence, index, agent_index, domain))
@@ -222,6 +247,9 @@ class MessageCache:
     @torch.no_grad()
     def confidence(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> np.ndarray:
         """``(H, W)``: the sender's own head's confidence on its map (what a sparse codec thresholds)."""
+        if self._shares_message(model):
+            return self.products.confidence(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
+
         def compute() -> np.ndarray:
             msg = self.message(sequence, index, agent_index, model, domain)
             return self.model(model).confidence(msg.features)
@@ -332,6 +360,39 @@ def message_cache_settings(config: Any) -> dict[str, Any]:
     return {"ego_model": config.ego_model, "zoo_dir": config.zoo_dir, "score_threshold": config.score_threshold,
             "feature_aligners": tuple(config.feature_aligners), "message_store": config.message_store,
             "device": config.device}
+
+
+def cache_for_config(config: Any, source: FrameSource, products: MessageCache | None = None) -> MessageCache:
+    """The ``MessageCache`` an env of ``config`` (an ``EnvConfig``) computes its messages with, on
+    ``source``; ``products``: a cache that serves its scans and messages (class docstring)."""
+    return MessageCache(source, config.ego_model, config.cache_entries, config.zoo_dir, config.score_threshold,
+                        config.cache_mb, aligners=config.feature_aligners, store=config.message_store,
+                        device=config.device, products=products)
+
+
+def serves_products(products: MessageCache, config: Any, source: FrameSource) -> bool:
+    """Whether ``products`` may serve the scans and messages of a cache for ``config`` on ``source``
+    (what :func:`_check_products` requires, read from the config and the ego model's card)."""
+    return (products.products is None and products.source is source and products.zoo_dir == config.zoo_dir
+            and products.score_threshold == config.score_threshold and products.store_path == config.message_store
+            and str(products.device) == str(resolve_device(config.device))
+            and zoo.card(config.ego_model, config.zoo_dir).info.feature_grid == products.ego_info.feature_grid)
+
+
+def _check_products(cache: MessageCache, products: MessageCache) -> None:
+    """``ValueError`` naming the field unless ``products`` computes ``cache``'s scans and messages the
+    same way: the same frame source (object), zoo, score threshold, crop grid, device and store."""
+    if products.products is not None:
+        raise ValueError("MessageCache: products= must be a cache that computes its own products (not one that "
+                         "reads another's)")
+    pairs = {"source": (cache.source is products.source, True), "zoo_dir": (cache.zoo_dir, products.zoo_dir),
+             "score_threshold": (cache.score_threshold, products.score_threshold),
+             "crop grid": (cache.ego_info.feature_grid, products.ego_info.feature_grid),
+             "device": (str(cache.device), str(products.device)), "message_store": (cache.store_path, products.store_path)}
+    for name, (mine, theirs) in pairs.items():
+        if mine != theirs:
+            detail = "another frame source object" if name == "source" else f"{theirs!r}, this cache {mine!r}"
+            raise ValueError(f"MessageCache: products= cannot serve this cache: its {name} differs ({detail})")
 
 
 def _refuse_confidence(codec: Codec, model: str) -> None:

@@ -138,7 +138,7 @@ from hydra_env.data.frame import Frame, FrameSource
 from hydra_env.data.synthetic import SyntheticDataset
 from hydra_env.env.churn import Churn
 from hydra_env.env.links import CommTotals, EnvLinks, Transmission, message_size
-from hydra_env.env.messages import Member, MessageCache, message_cache_settings
+from hydra_env.env.messages import Member, MessageCache, cache_for_config, message_cache_settings
 from hydra_env.env.pipeline import FusionPipeline, FusionRequest, PhaseTimer, PoseFilters, Routed
 from hydra_env.env.reward import GroundTruth, StepScore, ground_truth, score_step
 from hydra_env.env.spaces import (EGO_MASK_SIZE, SMOOTHING_CHOICES, action_space_collaborator, action_space_ego,
@@ -202,10 +202,7 @@ class HydraParallelEnv(ParallelEnv):
         self.source = source if source is not None else SyntheticDataset(self.config.dataset)
         if source is not None:
             _check_source_sizes(self.config, source)
-        self.messages = messages if messages is not None else MessageCache(
-            self.source, self.config.ego_model, self.config.cache_entries, self.config.zoo_dir,
-            self.config.score_threshold, self.config.cache_mb, aligners=self.config.feature_aligners,
-            store=self.config.message_store, device=self.config.device)
+        self.messages = messages if messages is not None else cache_for_config(self.config, self.source)
         _check_shared_messages(self.messages, self.config, self.source)
         ego = self.messages.ego_info
         self.ego_domain = ego.domain
