@@ -107,3 +107,33 @@ def test_a_bench_job_casts_each_scan_once_across_its_caches(monkeypatch: pytest.
             for u, v in zip((*x.final, *x.gt), (*y.final, *y.gt)):
                 assert np.array_equal(u, v)
             assert x.routes == y.routes and x.reward == y.reward and x.domain_scores == y.domain_scores
+
+
+def test_a_store_fingerprint_names_its_device_and_cpu_stores_read_as_before(world: SyntheticDataset) -> None:
+    from dataclasses import replace
+
+    from hydra_env.env.message_store import MessageStoreError, StoreFingerprint
+
+    cpu = MessageCache(world).fingerprint()
+    assert cpu.device == "cpu" and "device" not in cpu.to_json()  # a CPU store's manifest is today's
+    assert StoreFingerprint.from_json(cpu.to_json()) == cpu
+    gpu = replace(cpu, device="cuda")
+    assert gpu.to_json()["device"] == "cuda" and StoreFingerprint.from_json(gpu.to_json()) == gpu
+    assert gpu.mismatch(cpu) == "device is 'cuda' in the store, '<absent>' in this env"
+    with pytest.raises(MessageStoreError, match="fingerprint.device has the wrong type"):
+        StoreFingerprint.from_json({**cpu.to_json(), "device": 0})
+
+
+def test_bench_and_cache_build_take_a_device_and_refuse_an_unusable_one(capsys: pytest.CaptureFixture,
+                                                                         tmp_path) -> None:  # noqa: ANN001
+    from hydra_env.cli import main
+
+    for argv in (["bench", "--device", "gpu"], ["cache", "build", "--out", "x", "--device", "cuda:x"]):
+        with pytest.raises(SystemExit):
+            main(argv)
+        assert "--device must be cpu, cuda or cuda:N" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        out = tmp_path / "bench"
+        assert main(["bench", "--device", "cuda", "--preset", "latent", "--policies", "late", "--worlds", "1",
+                     "--frames", "1", "--out", str(out)]) == 2
+        assert "sees no CUDA device" in capsys.readouterr().err and not out.exists()  # refused before any job

@@ -7,7 +7,7 @@ import re
 import sys
 from pathlib import Path
 
-from hydra_env.cli.help import _command, _positive_int, flag_text
+from hydra_env.cli.help import _command, _device, _positive_int, flag_text
 
 
 def _csv(kind):  # noqa: ANN001, ANN202
@@ -85,6 +85,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         jobs = [replace(j, data=data) for j in sweep_jobs(exp, allow_modules=args.allow_module)]
     else:
         jobs = sweep_jobs(exp, allow_modules=args.allow_module)
+    if args.device != "cpu":  # every job's envs on the device (EnvConfig.device); refused now if torch cannot use it
+        from hydra_env.perception.device import resolve_device
+
+        resolve_device(args.device)
+        jobs = [replace(j, overrides=(*j.overrides, ("device", args.device))) for j in jobs]
     store = JobStore(Path(args.out))
     store.check_out()  # a run refused for its --out is refused before the engine starts, changing nothing
     engine = make_engine(args.engine, args.workers, args.address, args.ship_package)
@@ -227,5 +232,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     bench.add_argument("--resume", action="store_true",
                        help="reuse the valid job files in --out/jobs of the same settings (a bad one is reported "
                             "and recomputed) and run only the missing jobs")
+    bench.add_argument("--device", default="cpu", type=_device,
+                       help="where every env's models run (EnvConfig.device: cpu, cuda or cuda:N); a device torch "
+                            "cannot use is refused before any job runs")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.set_defaults(func=_cmd_bench, command_line=None)

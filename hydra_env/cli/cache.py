@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hydra_env.cli.help import _command, _domains, _non_negative_int, _positive_int
+from hydra_env.cli.help import _command, _device, _domains, _non_negative_int, _positive_int
 
 _DEFAULT_PRESET = "latent"
 # EnvConfig's and config.PRESETS' values, spelt out so that building the parser imports no torch
@@ -37,7 +37,7 @@ def _build_config(args: argparse.Namespace, preset: str):  # noqa: ANN202 - an E
     dataset = DatasetConfig(seed=args.seed, num_sequences=args.sequences, num_frames=args.frames, domains=args.domains)
     return make_config(preset, 0.0, dataset=dataset, ego_model=args.ego_model, score_threshold=args.score_threshold,
                        comm_range=args.comm_range, zoo_dir=None if args.zoo_dir is None else str(args.zoo_dir),
-                       feature_aligners=tuple(args.aligner))
+                       feature_aligners=tuple(args.aligner), device=args.device)
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
@@ -142,6 +142,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     build.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder (default: the package's)")
     build.add_argument("--no-confidence", action="store_true",
                        help="leave out the senders' confidence maps (only sparse feature codecs read them)")
+    build.add_argument("--device", default="cpu", type=_device,
+                       help="where the models run (cpu, cuda or cuda:N): the store then serves envs of that device "
+                            "type only, whose last bits it holds")
     build.add_argument("--dry-run", action="store_true", help="print the plan and its size, write nothing")
     build.add_argument("--overwrite", action="store_true", help="replace a store already in --out")
     build.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -78,3 +78,12 @@ def _domains(text: str) -> tuple[str, ...]:
     if not names or unknown:
         raise argparse.ArgumentTypeError(f"unknown domain(s) {unknown or text!r}; valid: {sorted(DOMAINS)}")
     return names
+
+
+def _device(text: str) -> str:
+    """``--device``: cpu, cuda or cuda:N (:func:`hydra_env.core.names.is_device_name`)."""
+    from hydra_env.core.names import is_device_name
+
+    if not is_device_name(text):
+        raise argparse.ArgumentTypeError(f"--device must be cpu, cuda or cuda:N; got {text!r}")
+    return text

@@ -131,22 +131,25 @@ class StoreFingerprint:
     crop_grid: dict[str, Any]  # the ego's feature grid: scans are cropped to it
     aligners: tuple[tuple[str, str], ...] = ()  # (aligner, card sha256): they change local decodings
     torch: str = str(torch.__version__)  # maps are bit-exact only within one torch build
+    device: str = "cpu"  # the device type the products were computed on: a GPU's last bits are not the CPU's
 
     def to_json(self) -> dict[str, Any]:
-        return {"source": self.source, "ego_model": self.ego_model, "ego_sha256": self.ego_sha256,
-                "score_threshold": self.score_threshold, "crop_grid": self.crop_grid,
-                "aligners": [list(a) for a in self.aligners], "torch": self.torch}
+        out = {"source": self.source, "ego_model": self.ego_model, "ego_sha256": self.ego_sha256,
+               "score_threshold": self.score_threshold, "crop_grid": self.crop_grid,
+               "aligners": [list(a) for a in self.aligners], "torch": self.torch}
+        return out if self.device == "cpu" else {**out, "device": self.device}  # CPU stores: as before
 
     @classmethod
     def from_json(cls, data: Any) -> StoreFingerprint:
         keys = ("source", "ego_model", "ego_sha256", "score_threshold", "crop_grid", "aligners", "torch")
-        if not isinstance(data, dict) or set(data) != set(keys):
+        if not isinstance(data, dict) or set(data) - {"device"} != set(keys):
             got = sorted(data) if isinstance(data, dict) else type(data).__name__
-            raise MessageStoreError(f"manifest field fingerprint must hold exactly {list(keys)}; got {got}")
+            raise MessageStoreError(f"manifest field fingerprint must hold exactly {list(keys)} (and 'device' for a "
+                                    f"store built off the CPU); got {got}")
         types = {"source": dict, "ego_model": str, "ego_sha256": str, "score_threshold": (int, float), "crop_grid": dict,
-                 "aligners": list, "torch": str}
+                 "aligners": list, "torch": str, "device": str}
         for k, t in types.items():
-            if not isinstance(data[k], t) or isinstance(data[k], bool):
+            if k in data and (not isinstance(data[k], t) or isinstance(data[k], bool)):
                 raise MessageStoreError(f"manifest field fingerprint.{k} has the wrong type: {data[k]!r:.200}")
         try:
             aligners = tuple((str(a), str(b)) for a, b in data["aligners"])
@@ -154,7 +157,7 @@ class StoreFingerprint:
             raise MessageStoreError(f"manifest field fingerprint.aligners is not a list of [name, sha256] pairs: "
                                     f"{data['aligners']!r:.200}") from None
         return cls(data["source"], data["ego_model"], data["ego_sha256"], data["score_threshold"], data["crop_grid"],
-                   aligners, data["torch"])
+                   aligners, data["torch"], data.get("device", "cpu"))
 
     def mismatch(self, env: StoreFingerprint) -> str | None:
         """``"<field> is <store's> in the store, <env's> in this env"`` for the first field (dotted, in

@@ -129,7 +129,8 @@ class MessageCache:
 
     def fingerprint(self) -> StoreFingerprint:
         """What a message store must have been built for to serve this cache: the frame source, the ego
-        model and its card digest, ``score_threshold``, the crop grid and the aligners (by card digest)."""
+        model and its card digest, ``score_threshold``, the crop grid, the aligners (by card digest) and
+        the device type (a store computed on a GPU serves GPU envs only, a CPU store CPU envs)."""
         from dataclasses import asdict
 
         from hydra_env.perception.aligner_zoo import aligner_card
@@ -138,7 +139,8 @@ class MessageCache:
         return StoreFingerprint(
             source=source_fingerprint(self.source), ego_model=ego, ego_sha256=zoo.card(ego, self.zoo_dir).sha256,
             score_threshold=self.score_threshold, crop_grid=asdict(self.ego_info.feature_grid),
-            aligners=tuple((n, aligner_card(n, self.zoo_dir).sha256) for n in self.aligner_names))
+            aligners=tuple((n, aligner_card(n, self.zoo_dir).sha256) for n in self.aligner_names),
+            device=self.device.type)
 
     @property
     def settings(self) -> dict[str, Any]:

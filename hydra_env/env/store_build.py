@@ -134,7 +134,7 @@ def _cache_for(config: EnvConfig) -> MessageCache:
     from hydra_env.data.synthetic import SyntheticDataset
 
     return MessageCache(SyntheticDataset(config.dataset), config.ego_model, 512, config.zoo_dir,
-                        config.score_threshold, 512.0, aligners=config.feature_aligners)
+                        config.score_threshold, 512.0, aligners=config.feature_aligners, device=config.device)
 
 
 def plan_message_store(config: EnvConfig, members: Sequence[tuple[str, str]] | None = None,
