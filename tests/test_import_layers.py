@@ -32,17 +32,54 @@ STATEMENTS = {"import torch": TRAINING_ONLY, **{f"import torch, {m}": TRAINING_O
               LOAD_THE_ZOO: TRAINING_ONLY, "import hydra_env.env.parallel_env": ("hydra_env.training",)}
 
 
+FORKED = """
+import json, os, sys, traceback
+import torch
+def loaded(prefixes):
+    return sorted(m for m in sys.modules if m.startswith(prefixes))
+out = {"import torch": loaded(BASELINE)}
+for statement, prefixes in RUNS:
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: this interpreter as it stood after `import torch`, nothing else run
+        os.close(r)
+        code = 1
+        try:
+            exec(statement, {})
+            os.write(w, json.dumps(loaded(prefixes)).encode())
+            code = 0
+        except BaseException:
+            traceback.print_exc()
+        sys.stderr.flush()
+        os._exit(code)
+    os.close(w)
+    with os.fdopen(r) as f:
+        data = f.read()
+    if os.waitpid(pid, 0)[1]:
+        sys.exit(f"{statement!r} failed in its forked child")
+    out[statement] = json.loads(data)
+print(json.dumps(out))
+"""
+"""One fresh interpreter imports torch (the ``import torch`` baseline), then forks a child for each
+other statement that starts with ``import torch``: each child is that interpreter as a fresh one would
+stand after its own ``import torch``, so it loads what the statement's fresh interpreter would, for
+one torch import instead of five."""
+
+
 @pytest.fixture(scope="module")
 def loaded() -> dict[str, list[str]]:
-    """The modules of its prefixes in ``sys.modules`` after each of ``STATEMENTS``, each run by its own
-    fresh interpreter (hash salt 0), two interpreters at a time (each imports torch: a few seconds apiece,
-    run one after another before)."""
-    items = list(STATEMENTS.items())
-    out: dict[str, list[str]] = {}
-    for i in range(0, len(items), 2):
-        pair = items[i:i + 2]
-        for (statement, _), stdout in zip(pair, run_in_fresh_processes([(_code(*it), "0") for it in pair])):
-            out[statement] = json.loads(stdout)
+    """The modules of its prefixes in ``sys.modules`` after each of ``STATEMENTS`` in a fresh
+    interpreter (hash salt 0): those starting with ``import torch`` in forked children of one
+    interpreter that imported torch (``FORKED``), the others each in its own, all started together
+    (each fresh interpreter imports torch, a few seconds apiece: six of them cost ~19-29 s before)."""
+    forked = [(s, p) for s, p in STATEMENTS.items() if s.startswith("import torch") and s != "import torch"]
+    alone = [(s, p) for s, p in STATEMENTS.items() if not s.startswith("import torch")]
+    code = f"BASELINE = {STATEMENTS['import torch']!r}; RUNS = {forked!r}\n" + FORKED
+    first, *rest = run_in_fresh_processes([(code, "0"), *[(_code(*it), "0") for it in alone]])
+    out: dict[str, list[str]] = json.loads(first)
+    for (statement, _), stdout in zip(alone, rest):
+        out[statement] = json.loads(stdout)
+    assert set(out) == set(STATEMENTS)
     return out
 
 
