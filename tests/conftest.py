@@ -10,8 +10,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _one_torch_thread() -> Any:
+    """The whole run in one torch thread (as test_fusion.py's module and everything after
+    test_sb3_vector.py already ran): the test worlds' maps are small, so a second intra-op thread
+    gains little, while on a shared 2-core machine with a busy neighbour it makes every conv spin
+    and wait (the 120-step churn stress: 23 s with one thread, 221 s with two, one core busy
+    elsewhere). The count is restored after the run."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def run_in_fresh_process(code: str, hash_seed: str) -> str:
