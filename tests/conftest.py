@@ -105,3 +105,163 @@ def copy_zoo(out: Path, models: tuple[str, ...], aligners: tuple[str, ...] = ())
         for ext in ("json", "safetensors"):
             shutil.copy(zoo.ZOO_DIR / "aligners" / f"{name}.{ext}", out / "aligners" / f"{name}.{ext}")
     return out
+
+
+# -- a process-wide memo of zoo models' perception, for the env test modules ------------------------
+PERCEPTION_MEMO_MODULES = frozenset({
+    "test_env", "test_pettingzoo", "test_no_aliasing", "test_links", "test_router_env", "test_oracle",
+    "test_vector_env", "test_codec_routes", "test_parallel_vector", "test_sb3_vector",
+})
+"""Test modules whose envs share :class:`_PerceptionMemo` (their claims are about the env's API, seeding,
+copies, churn and batching, not about how a map is computed): they play the same small worlds with the
+same shipped models, and each fresh env recomputed every map. Modules that patch a model's code paths,
+train, or compare a store or a device against a fresh computation are not in it.
+(test_validation_fuzz and the churn stress play worlds of their own: the memo's hashing only cost them.)"""
+
+PERCEPTION_MEMO_SKIP = frozenset({"test_churn_stress_every_id_once_per_episode"})
+
+PERCEPTION_MEMO_BYTES = 1536 * 2**20
+
+
+class _PerceptionMemo:
+    """``Detector.encode`` / ``Detector.decode`` / ``CollaborativeModel.decode_alone`` of models loaded
+    from a zoo card, memoized by (card digest, call, digest of the input array, thread count): only
+    while the model's parameters and buffers are the ones loaded (same tensors, no in-place change).
+    Hits return copies; the oldest entries go beyond ``PERCEPTION_MEMO_BYTES``."""
+
+    def __init__(self, max_bytes: int) -> None:
+        import weakref
+        from collections import OrderedDict
+
+        self.max_bytes = max_bytes
+        self.entries: OrderedDict[tuple, tuple[Any, int]] = OrderedDict()
+        self.nbytes = 0
+        self.enabled = False
+        self.hits = self.misses = 0
+        self.tags: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+    @staticmethod
+    def snapshot(module: Any) -> tuple:
+        import itertools
+
+        return tuple((id(t), t._version) for t in itertools.chain(module.parameters(), module.buffers()))
+
+    def tag(self, module: Any, tag: tuple) -> None:
+        self.tags[module] = (tag, self.snapshot(module))
+
+    def key(self, module: Any, call: str, array: Any, *rest: Any) -> tuple | None:
+        import torch
+
+        if not self.enabled:
+            return None
+        entry = self.tags.get(module)
+        if entry is None or entry[1] != self.snapshot(module):
+            return None
+        if isinstance(array, torch.Tensor):
+            if array.device.type != "cpu" or array.requires_grad:
+                return None
+            array = array.detach().contiguous().numpy()
+        array = np.ascontiguousarray(array)
+        h = hashlib.blake2b(f"{array.dtype}{array.shape}".encode(), digest_size=20)
+        h.update(memoryview(array).cast("B"))
+        return (entry[0], call, h.hexdigest(), torch.get_num_threads(), *rest)
+
+    def get(self, key: tuple) -> Any:
+        found = self.entries.get(key)
+        if found is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        self.entries.move_to_end(key)
+        return found[0]
+
+    def put(self, key: tuple, value: Any, nbytes: int) -> None:
+        self.entries[key] = (value, nbytes)
+        self.nbytes += nbytes
+        while self.nbytes > self.max_bytes and self.entries:
+            _, (_, n) = self.entries.popitem(last=False)
+            self.nbytes -= n
+
+
+_MEMO = _PerceptionMemo(PERCEPTION_MEMO_BYTES)
+
+
+def _copy_detections(d: Any) -> Any:
+    return type(d)(d.boxes.copy(), d.scores.copy(), d.labels.copy())
+
+
+def _detections_bytes(d: Any) -> int:
+    return d.boxes.nbytes + d.scores.nbytes + d.labels.nbytes
+
+
+@pytest.fixture(scope="session")
+def _perception_memo_installed() -> Any:
+    """Wrap the zoo's loader (to tag what it loads) and the three calls (to look them up) once."""
+    import json
+
+    from hydra_env.perception import zoo
+    from hydra_env.perception.collaborative import CollaborativeModel
+    from hydra_env.perception.detector import Detector
+
+    originals = (zoo._verify, Detector.encode, Detector.decode, CollaborativeModel.decode_alone)
+    verify, encode, decode, decode_alone = originals
+
+    def tagged_verify(name: str, raw: dict, card_path: Path, base: Path) -> Any:
+        meta, model = verify(name, raw, card_path, base)
+        card = hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()
+        if isinstance(model, CollaborativeModel):
+            _MEMO.tag(model.detector, ("detector", card))
+            _MEMO.tag(model, ("collaborative", card))
+        else:
+            _MEMO.tag(model, ("detector", card))
+        return meta, model
+
+    def memo_encode(self: Any, points: Any) -> Any:
+        key = _MEMO.key(self, "encode", points)
+        hit = None if key is None else _MEMO.get(key)
+        if hit is not None:
+            self.eval()
+            return hit.clone()
+        out = encode(self, points)
+        if key is not None:
+            _MEMO.put(key, out.clone(), out.nelement() * out.element_size())
+        return out
+
+    def memoized_decoder(original: Any, call: str) -> Any:
+        def memo_decode(self: Any, features: Any, score_threshold: float = 0.1) -> Any:
+            key = _MEMO.key(self, call, features, float(score_threshold))
+            hit = None if key is None else _MEMO.get(key)
+            if hit is not None:
+                self.eval()
+                return _copy_detections(hit)
+            out = original(self, features, score_threshold)
+            if key is not None:
+                _MEMO.put(key, _copy_detections(out), _detections_bytes(out))
+            return out
+        return memo_decode
+
+    zoo._verify = tagged_verify
+    Detector.encode = memo_encode
+    Detector.decode = memoized_decoder(decode, "decode")
+    CollaborativeModel.decode_alone = memoized_decoder(decode_alone, "decode_alone")
+    yield _MEMO
+    zoo._verify, Detector.encode, Detector.decode, CollaborativeModel.decode_alone = originals
+
+
+@pytest.fixture(autouse=True)
+def _perception_memo(request: pytest.FixtureRequest) -> Any:
+    """Look up and fill the memo in the modules of ``PERCEPTION_MEMO_MODULES`` only (and never when
+    HYDRA_TEST_NO_MEMO is set: the run without it, for comparison)."""
+    import os
+
+    name = request.module.__name__.rpartition(".")[2]
+    if (name not in PERCEPTION_MEMO_MODULES or request.function.__name__ in PERCEPTION_MEMO_SKIP
+            or os.environ.get("HYDRA_TEST_NO_MEMO")):
+        yield
+        return
+    memo = request.getfixturevalue("_perception_memo_installed")
+    memo.enabled = True
+    try:
+        yield
+    finally:
+        memo.enabled = False
