@@ -255,7 +255,7 @@ def _perception_memo(request: pytest.FixtureRequest) -> Any:
     import os
 
     name = request.module.__name__.rpartition(".")[2]
-    if (name not in PERCEPTION_MEMO_MODULES or request.function.__name__ in PERCEPTION_MEMO_SKIP
+    if (name not in PERCEPTION_MEMO_MODULES or getattr(request.function, "__name__", "") in PERCEPTION_MEMO_SKIP
             or os.environ.get("HYDRA_TEST_NO_MEMO")):
         yield
         return
