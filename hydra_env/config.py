@@ -23,7 +23,7 @@ from hydra_env.core.classes import CLASS_NAMES
 from hydra_env.core.names import MERGE_OPERATORS, is_device_name, is_model_name
 from hydra_env.data.synthetic import DatasetConfig
 
-__all__ = ["AgentSpec", "ChurnConfig", "EnvConfig", "GilbertElliott", "LinkConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
+__all__ = ["ATTACK_KINDS", "AgentSpec", "Attack", "ChurnConfig", "EnvConfig", "GilbertElliott", "LinkConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
            "MAX_ROT_STD", "PRESETS", "PoseNoise", "make_config"]
 
 MAX_POS_STD = 100.0
@@ -92,6 +92,84 @@ class PoseNoise:
         return self.pos_std == 0.0 and self.rot_std == 0.0
 
 
+ATTACK_KINDS: tuple[str, ...] = ("spoof", "remove", "perturb", "pose", "replay")
+"""The attacks an :class:`Attack` models (issue 31; ``docs/attacks.md``)."""
+
+
+def _interval(cls: str, name: str, value: Any, low: float, high: float) -> None:
+    """``value`` is a pair ``(a, b)`` of finite numbers with ``low <= a <= b <= high``."""
+    ok = (isinstance(value, tuple) and len(value) == 2 and all(is_finite_real(v) for v in value)
+          and low <= value[0] <= value[1] <= high)
+    check_field(ok, cls, name, value, f"a pair (a, b) of numbers with {low:g} <= a <= b <= {high:g}")
+
+
+@dataclass(frozen=True)
+class Attack:
+    """How a collaborator lies: one documented model of a published attack, deterministic under the
+    env's seed. Which agents attack is privileged: only ``infos[agent]["truth"]["attack"]`` says it.
+
+    * ``"spoof"``: a ghost vehicle ``ghost_distance`` metres ahead of the ego (drawn once per stay) in
+      its boxes and, with ``feature_attack``, in its map (a targeted PGD on the ego's head: the ego's
+      decoding of the map shows it; Zhang et al., USENIX Security 2024, spoofing at late and
+      intermediate fusion);
+    * ``"remove"``: its boxes within ``remove_radius`` of the ego taken out and, with
+      ``feature_attack``, suppressed in its map (targeted PGD; their object removal);
+    * ``"perturb"``: ROBOSAC's untargeted PGD (ICCV 2023) on its map, raising the ego head's loss on
+      the fused output of the ego and this agent against their clean detections; its boxes honest;
+    * ``"pose"``: reports its pose off by ``pose_offset`` (metres, metres, degrees; the same offset
+      every frame, on top of its pose noise);
+    * ``"replay"``: sends the message of ``lag`` frames before (at most back to the frame it joined)
+      as the current one: map, boxes and the pose it had then.
+
+    The PGD runs ``iterations`` signed-gradient steps of ``step_size`` inside an L-inf ball of
+    ``eps`` (feature units; ROBOSAC: 0.5, 15 steps of 0.1). The default 5 steps keep an attacked
+    frame near 0.5 s on 2 cores (``docs/attacks.md``); each frame's attack is computed once per
+    frame and agent and cached like the honest message.
+    """
+
+    kind: str
+    """One of :data:`ATTACK_KINDS`."""
+    ghost_distance: tuple[float, float] = (5.0, 30.0)
+    """``spoof``: range (metres, ego frame, ahead) the ghost's distance is drawn from, uniformly."""
+    remove_radius: float = 30.0
+    """``remove``: boxes whose centre lies within this many metres of the ego are removed."""
+    feature_attack: bool = True
+    """``spoof`` / ``remove``: also attack the map (PGD), not only the boxes."""
+    eps: float = 0.5
+    """PGD: L-inf bound of the map perturbation (feature units), in (0, 100]."""
+    iterations: int = 5
+    """PGD: signed-gradient steps, in [1, 100]."""
+    step_size: float = 0.1
+    """PGD: size of each step (feature units), in (0, 100]."""
+    pose_offset: tuple[float, float, float] = (2.0, 2.0, 5.0)
+    """``pose``: (x m, y m, yaw degrees) added to the reported world pose."""
+    lag: int = 10
+    """``replay``: how many frames old the replayed message is, in [1, 1000]."""
+
+    def __post_init__(self) -> None:
+        check_field(isinstance(self.kind, str) and self.kind in ATTACK_KINDS, "Attack", "kind", self.kind,
+                    f"one of {list(ATTACK_KINDS)}")
+        _interval("Attack", "ghost_distance", self.ghost_distance, 0.0, 200.0)
+        check_field(is_finite_real(self.remove_radius) and 0 < self.remove_radius <= 200, "Attack", "remove_radius",
+                    self.remove_radius, "a number in (0, 200]")
+        _bool("Attack", "feature_attack", self.feature_attack)
+        for name in ("eps", "step_size"):
+            value = getattr(self, name)
+            check_field(is_finite_real(value) and 0 < value <= 100, "Attack", name, value, "a number in (0, 100]")
+        check_field(is_int(self.iterations) and 1 <= self.iterations <= 100, "Attack", "iterations", self.iterations,
+                    "an int in [1, 100]")
+        off = self.pose_offset
+        check_field(isinstance(off, tuple) and len(off) == 3 and all(is_finite_real(v) for v in off)
+                    and max(abs(off[0]), abs(off[1])) <= MAX_POS_STD and abs(off[2]) <= 180, "Attack", "pose_offset",
+                    off, f"(x m, y m, yaw deg) with |x|, |y| <= {MAX_POS_STD:g} and |yaw| <= 180")
+        check_field(is_int(self.lag) and 1 <= self.lag <= 1000, "Attack", "lag", self.lag, "an int in [1, 1000]")
+
+    @property
+    def attacks_map(self) -> bool:
+        """Whether the agent's map is changed (a PGD runs): perturb, and spoof / remove with ``feature_attack``."""
+        return self.kind == "perturb" or (self.kind in ("spoof", "remove") and self.feature_attack)
+
+
 @dataclass(frozen=True)
 class AgentSpec:
     """One kind of collaborator: its detector (a zoo name), sensor domain, pose noise, mix weight."""
@@ -109,6 +187,8 @@ class AgentSpec:
     link: LinkConfig | None = None
     """This kind's link to the ego (e.g. an RSU's fibre-backed one), overriding ``EnvConfig.link``,
     which must then be set (the ego's receive budget is its); ``None`` (default): ``EnvConfig.link``."""
+    attack: Attack | None = None
+    """How agents of this kind lie (:class:`Attack`); ``None`` (default): honest."""
 
     def __post_init__(self) -> None:
         is_zoo_name = is_model_name(self.model)
@@ -125,6 +205,8 @@ class AgentSpec:
                     "a finite number > 0")
         check_field(self.link is None or isinstance(self.link, LinkConfig), "AgentSpec", "link", self.link,
                     "a LinkConfig or None")
+        check_field(self.attack is None or isinstance(self.attack, Attack), "AgentSpec", "attack", self.attack,
+                    "an Attack or None")
 
 
 @dataclass(frozen=True)

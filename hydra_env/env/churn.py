@@ -9,6 +9,7 @@ import numpy as np
 
 from hydra_env.config import AgentSpec, ChurnConfig
 from hydra_env.data.frame import Frame
+from hydra_env.env.attacks import draw_attack
 from hydra_env.env.noise import PoseNoiseProcess
 from hydra_env.env.types import EGO_INDEX, Collaborator
 from hydra_env.perception.types import ModelInfo
@@ -73,9 +74,10 @@ class Churn:
         lifetime = self.config.mean_lifetime
         leaves = None if lifetime is None else step + max(1, int(round(rng.exponential(lifetime))))
         noise = PoseNoiseProcess(self.config.noise_of(spec), rng.spawn(1)[0])
+        attack = None if spec.attack is None else draw_attack(spec.attack, self.ego.domain, rng)  # honest: no draw
         c = Collaborator(agent_id=self.pool[self.next_id], world_id=int(frame.agent_ids[agent_index]), model=spec.model,
                          domain=domain, kind=kind_of(info, domain, self.ego), arch=info.arch, joined_step=step,
-                         leaves_step=leaves, noise_state=noise, link=spec.link)
+                         leaves_step=leaves, noise_state=noise, link=spec.link, attack=attack)
         self.next_id += 1
         self.live[c.agent_id] = c
         return c

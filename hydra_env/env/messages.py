@@ -41,6 +41,8 @@ import torch
 from hydra_env.comm.codecs import Codec, Dense
 from hydra_env.core.detections import Detections
 from hydra_env.data.frame import Frame, FrameSource, count_hits
+from hydra_env.geometry.transforms import se2_relative
+from hydra_env.env.attacks import ActiveAttack, attacked_message
 from hydra_env.env.cache import LRUCache
 from hydra_env.env.message_store import MessageStore, StoreFingerprint, source_fingerprint
 from hydra_env.env.types import EGO_INDEX, Message
@@ -215,8 +217,13 @@ class MessageCache:
         return self.scan(sequence, index, agent_index, domain).hit_counts
 
     @torch.no_grad()
-    def message(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> Message:
-        """The message of the agent running ``model`` on its ``domain`` scan."""
+    def message(self, sequence: int, index: int, agent_index: int, model: str, domain: str, *,
+                attack: ActiveAttack | None = None) -> Message:
+        """The message of the agent running ``model`` on its ``domain`` scan; with ``attack``, the one
+        that attacker sends instead (:func:`hydra_env.env.attacks.attacked_message`)."""
+        if attack is not None:
+            return self.cache.get(("message", sequence, index, agent_index, model, domain, attack),
+                                  lambda: self._attacked(sequence, index, agent_index, model, domain, attack))
         if self._shares_message(model):
             return self.products.message(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
 
@@ -230,10 +237,36 @@ class MessageCache:
             return Message(stored[0], stored[1], self.model_info(model))
         return self.cache.get(("message", sequence, index, agent_index, model, domain), compute)
 
+    def _attacked(self, sequence: int, index: int, agent_index: int, model: str, domain: str,
+                  attack: ActiveAttack) -> Message:
+        """The attacker's message of that frame, from its honest one and the frame's true poses."""
+        honest = self.message(sequence, index, agent_index, model, domain)
+        frame = self.frame(sequence, index)
+        ego_in_sender = se2_relative(frame.agent_poses[agent_index], frame.agent_poses[EGO_INDEX])
+        ego_map = self.ego_message(sequence, index, attack.ego_domain).features if attack.kind == "perturb" else None
+        return attacked_message(honest, attack, ego_in_sender, self.collaborative, self._to_ego_grid(model), ego_map,
+                                self.score_threshold)
+
+    def _to_ego_grid(self, model: str) -> Callable[[torch.Tensor], torch.Tensor]:
+        """How a sent map of ``model`` reaches the ego's grid, differentiably: its aligner, else ``adapt``."""
+        if model in self.aligners:
+            aligner = self.aligners[model]
+            if aligner.encoder is not None:
+                raise ValueError(f"{model}: its aligner encodes the scan itself, so no sent map can be attacked")
+            return aligner
+        info = self.model_info(model)
+        return lambda x: adapt_to(x, info, self.ego_info)
+
     @torch.no_grad()
-    def local_decoding(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> Detections:
+    def local_decoding(self, sequence: int, index: int, agent_index: int, model: str, domain: str, *,
+                       attack: ActiveAttack | None = None) -> Detections:
         """B_pred: the ego's collaborative path on that message's map alone (through its model's
-        aligner if one is loaded, else through ``adapt``)."""
+        aligner if one is loaded, else through ``adapt``); of the attacked map with ``attack``."""
+        if attack is not None:
+            key = ("local", sequence, index, agent_index, model, domain, attack)
+            return self.cache.get(key, lambda: self.collaborative.decode_alone(
+                self.adapted(sequence, index, agent_index, model, domain, attack=attack), self.score_threshold))
+
         def compute() -> Detections:
             if model in self.aligners:
                 mapped = self.adapted(sequence, index, agent_index, model, domain)
@@ -247,8 +280,13 @@ class MessageCache:
         return self.cache.get(("local", sequence, index, agent_index, model, domain), compute)
 
     @torch.no_grad()
-    def confidence(self, sequence: int, index: int, agent_index: int, model: str, domain: str) -> np.ndarray:
+    def confidence(self, sequence: int, index: int, agent_index: int, model: str, domain: str, *,
+                   attack: ActiveAttack | None = None) -> np.ndarray:
         """``(H, W)``: the sender's own head's confidence on its map (what a sparse codec thresholds)."""
+        if attack is not None:
+            return self.cache.get(("confidence", sequence, index, agent_index, model, domain, attack),
+                                  lambda: self.model(model).confidence(
+                                      self.message(sequence, index, agent_index, model, domain, attack=attack).features))
         if self._shares_message(model):
             return self.products.confidence(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
 
@@ -263,22 +301,24 @@ class MessageCache:
 
     @torch.no_grad()
     def sent(self, sequence: int, index: int, agent_index: int, model: str, domain: str,
-             codec: Codec) -> tuple[torch.Tensor, int]:
+             codec: Codec, *, attack: ActiveAttack | None = None) -> tuple[torch.Tensor, int]:
         """The map the sender transmits through ``codec`` as the ego decodes it, and its payload bytes:
         an aligned sender sends its aligned map (HEAL aligns on the sender's side), any other its own
         map, whose sparse cells its own head's confidence picks (Where2comm)."""
         def compute() -> tuple[torch.Tensor, int]:
             if model in self.aligners:
                 _refuse_confidence(codec, model)
-                return codec.roundtrip(self.adapted(sequence, index, agent_index, model, domain))
-            msg = self.message(sequence, index, agent_index, model, domain)
-            conf = self.confidence(sequence, index, agent_index, model, domain) if codec.needs_confidence else None
+                return codec.roundtrip(self.adapted(sequence, index, agent_index, model, domain, attack=attack))
+            msg = self.message(sequence, index, agent_index, model, domain, attack=attack)
+            conf = (self.confidence(sequence, index, agent_index, model, domain, attack=attack)
+                    if codec.needs_confidence else None)
             return codec.roundtrip(msg.features, conf)
 
-        return self.cache.get(("sent", sequence, index, agent_index, model, domain, codec), compute)
+        key = ("sent", sequence, index, agent_index, model, domain, codec)
+        return self.cache.get(key if attack is None else (*key, attack), compute)
 
     def payload_bytes(self, sequence: int, index: int, agent_index: int, model: str, domain: str,
-                      codec: Codec) -> int:
+                      codec: Codec, *, attack: ActiveAttack | None = None) -> int:
         """Bytes of the payload :meth:`sent` would give, counted without encoding the map (what the
         links and the route sizes of the observations price; an aligned sender's map is the ego's grid)."""
         def compute() -> int:
@@ -286,43 +326,49 @@ class MessageCache:
                 _refuse_confidence(codec, model)
                 ego = self.ego_info
                 return codec.size_of((ego.feature_channels, ego.feature_grid.ny, ego.feature_grid.nx))
-            msg = self.message(sequence, index, agent_index, model, domain)
-            conf = self.confidence(sequence, index, agent_index, model, domain) if codec.needs_confidence else None
+            msg = self.message(sequence, index, agent_index, model, domain, attack=attack)
+            conf = (self.confidence(sequence, index, agent_index, model, domain, attack=attack)
+                    if codec.needs_confidence else None)
             return codec.size_of(tuple(msg.features.shape), conf)  # type: ignore[arg-type]
 
-        return self.cache.get(("payload_bytes", sequence, index, agent_index, model, domain, codec), compute)
+        key = ("payload_bytes", sequence, index, agent_index, model, domain, codec)
+        return self.cache.get(key if attack is None else (*key, attack), compute)
 
     @torch.no_grad()
     def adapted(self, sequence: int, index: int, agent_index: int, model: str, domain: str,
-                codec: Codec | None = None) -> torch.Tensor:
+                codec: Codec | None = None, *, attack: ActiveAttack | None = None) -> torch.Tensor:
         """The message's map in the ego's grid and channels: through its model's aligner if one is
         loaded, else resampled and padded / cut (what a naive ego fuses); with a lossy ``codec``, the
-        map as received through it (:meth:`sent`), adapted after decoding."""
+        map as received through it (:meth:`sent`), adapted after decoding; with ``attack``, of the
+        map that attacker sends."""
         if codec is not None and not isinstance(codec, Dense):
-            return self._adapted_through(sequence, index, agent_index, model, domain, codec)
-        msg = self.message(sequence, index, agent_index, model, domain)
+            return self._adapted_through(sequence, index, agent_index, model, domain, codec, attack)
+        msg = self.message(sequence, index, agent_index, model, domain, attack=attack)
+        tail = () if attack is None else (attack,)
         if model in self.aligners:
             aligner = self.aligners[model]
             if aligner.encoder is not None:  # HEAL-trained encoder: the map it sends comes from the scan
+                if attack is not None and attack.attack.attacks_map:
+                    raise ValueError(f"{model}: its aligner encodes the scan itself, so no sent map can be attacked")
+
                 def align() -> torch.Tensor:
                     return aligner.align_points(self.points(sequence, index, agent_index, domain))
             else:
                 def align() -> torch.Tensor:
                     return aligner(msg.features)
-            return self.cache.get(("aligned", sequence, index, agent_index, model, domain), align)
+            return self.cache.get(("aligned", sequence, index, agent_index, model, domain, *tail), align)
         if msg.info.feature_channels == self.ego_info.feature_channels and msg.info.feature_grid == self.ego_info.feature_grid:
             return msg.features  # same shape: adapt is the identity, nothing to cache twice
 
         def compute() -> torch.Tensor:
-            msg = self.message(sequence, index, agent_index, model, domain)
             return adapt_to(msg.features, msg.info, self.ego_info)
 
-        return self.cache.get(("adapted", sequence, index, agent_index, model, domain), compute)
+        return self.cache.get(("adapted", sequence, index, agent_index, model, domain, *tail), compute)
 
     def _adapted_through(self, sequence: int, index: int, agent_index: int, model: str, domain: str,
-                         codec: Codec) -> torch.Tensor:
+                         codec: Codec, attack: ActiveAttack | None = None) -> torch.Tensor:
         """:meth:`adapted` of the map received through ``codec``."""
-        received, _ = self.sent(sequence, index, agent_index, model, domain, codec)
+        received, _ = self.sent(sequence, index, agent_index, model, domain, codec, attack=attack)
         if model in self.aligners:
             return received  # already in the ego's grid
         info = self.model_info(model)
@@ -332,7 +378,8 @@ class MessageCache:
         def compute() -> torch.Tensor:
             return adapt_to(received, info, self.ego_info)
 
-        return self.cache.get(("adapted", sequence, index, agent_index, model, domain, codec), compute)
+        key = ("adapted", sequence, index, agent_index, model, domain, codec)
+        return self.cache.get(key if attack is None else (*key, attack), compute)
 
     def ego_message(self, sequence: int, index: int, domain: str) -> Message:
         """The ego's own message (its detector on its ``domain`` scan)."""
@@ -340,19 +387,23 @@ class MessageCache:
 
     def memoized_stage1(self, sequence: int, index: int, domain: str, members: Sequence[Member], poses: np.ndarray,
                         fuse: Callable[[], Detections], frames: tuple[int, ...] | None = None,
-                        codecs: tuple[Codec | None, ...] | None = None) -> Detections:
+                        codecs: tuple[Codec | None, ...] | None = None,
+                        attacks: tuple[ActiveAttack | None, ...] | None = None) -> Detections:
         """The stage-1 result of the ego (scanning ``domain``) with ``members`` at the exact ``poses``
         ``(M, 3)`` (ego frame) of this frame: cached, computed by ``fuse`` on a miss
         (:func:`hydra_env.env.pipeline.fuse_members` is the one caller). Its own LRU: noisy poses
         miss, and their entries must not evict the feature maps. ``frames``: each member's frame where
         some message is late (None: all of frame ``index``); ``codecs``: each member's codec where some
-        map went through a lossy one (None: all dense)."""
+        map went through a lossy one (None: all dense); ``attacks``: each member's attack where some
+        member attacks (None: all honest)."""
         poses = np.ascontiguousarray(poses, dtype=np.float64)
         key = ("stage1", sequence, index, domain, tuple(members), poses.tobytes())
         if frames is not None:
             key += (frames,)
         if codecs is not None:
             key += (codecs,)
+        if attacks is not None:
+            key += (("attacks", attacks),)
         return self.stage1_cache.get(key, fuse)
 
 

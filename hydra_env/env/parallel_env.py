@@ -136,6 +136,7 @@ from hydra_env.core.checks import is_int, seed_error
 from hydra_env.core.detections import Detections
 from hydra_env.data.frame import Frame, FrameSource
 from hydra_env.data.synthetic import SyntheticDataset
+from hydra_env.env.attacks import pose_lie, replayed_index
 from hydra_env.env.churn import Churn
 from hydra_env.env.links import CommTotals, EnvLinks, Transmission, message_size
 from hydra_env.env.messages import Member, MessageCache, cache_for_config, message_cache_settings
@@ -259,6 +260,14 @@ class HydraParallelEnv(ParallelEnv):
                     needs.append((f"{where} {spec.model!r} ({how})", domain))
         for spec in (*churn.initial, *churn.mix):  # a CPU-only model is refused now, not when it first joins
             check_on_device(self.messages.model_info(spec.model).arch, spec.model, self.messages.device)
+        self._has_attackers = any(spec.attack is not None for spec in (*churn.initial, *churn.mix))
+        for where, specs in (("churn.initial", churn.initial), ("churn.mix", churn.mix)):
+            for spec in specs:  # a map attack needs a sent map: an aligner that encodes the scan itself has none
+                aligner = self.messages.aligners.get(spec.model)
+                if spec.attack is not None and spec.attack.attacks_map and aligner is not None and aligner.encoder is not None:
+                    raise ValueError(f"EnvConfig: {where} {spec.model!r} attacks its map ({spec.attack.kind!r}), but its "
+                                     "feature aligner encodes the scan itself, so it sends no map to attack; set "
+                                     "Attack(feature_attack=False) or drop the aligner")
         if needs:
             listed = "; ".join(f"{who} runs on {domain!r}" for who, domain in needs)
             wanted = tuple(dict.fromkeys((*available, *(domain for _, domain in needs))))
@@ -530,7 +539,9 @@ class HydraParallelEnv(ParallelEnv):
             return message_size(route, message)
         model = self.churn.live[agent].model
         if codec is not None:
-            payload = self.messages.payload_bytes(self._sequence, self.frame_index, *self._member(agent, frame), codec)
+            now = self._routed(agent, frame, None)
+            index = self.frame_index if now.index is None else now.index
+            payload = self.messages.payload_bytes(self._sequence, index, *now.member, codec, attack=now.attack)
         elif model in self.messages.aligners:
             ego = self.messages.ego_info
             payload = Dense().payload_bytes((ego.feature_channels, ego.feature_grid.ny, ego.feature_grid.nx))
@@ -547,8 +558,7 @@ class HydraParallelEnv(ParallelEnv):
         without a report (``silent``)."""
         codecs = codecs or {}
         if sent is None:
-            agents = {a: Routed(self._member(a, frame), self._relative_reported(a, frame), self._nominal_std(a))
-                      for a in routes}
+            agents = {a: self._routed(a, frame, None) for a in routes}
             agents.update({a: replace(agents[a], codec=c) for a, c in codecs.items()})
             return FusionRequest(self._sequence, self.frame_index, frame, self.ego_domain, routes, agents, alignment,
                                  smoothing)
@@ -560,16 +570,36 @@ class HydraParallelEnv(ParallelEnv):
                              smoothing, silent)
 
     def _routed(self, agent: str, frame: Frame, step: int | None) -> Routed:
-        """``agent`` as the pipeline sees it when its message carries episode step ``step``'s frame
-        (None or this step: the current one)."""
+        """``agent`` as the pipeline sees it when its message is the one sent at episode step ``step``
+        (None or this step: the current one; a replayer's carries an older frame)."""
+        c = self.churn.live[agent]
+        attack = c.attack if c.attack is not None and c.attack.changes_message else None  # type: ignore[attr-defined]
+        if c.attack is not None and c.attack.kind == "replay":  # type: ignore[attr-defined]
+            return self._replayed(agent, frame, self._step if step is None else step)
         if step is None or step == self._step:
-            return Routed(self._member(agent, frame), self._relative_reported(agent, frame), self._nominal_std(agent))
+            return Routed(self._member(agent, frame), self._relative_reported(agent, frame), self._nominal_std(agent),
+                          attack=attack)
         index = self._start + step
         then = self.messages.frame(self._sequence, index)
-        c = self.churn.live[agent]
         member = (then.agent_index(c.world_id), c.model, c.domain)
         reported = se2_relative(frame.agent_poses[EGO_INDEX], self.links.reports[agent][step])
-        return Routed(member, reported, self._nominal_std(agent), index)
+        return Routed(member, reported, self._nominal_std(agent), index, attack=attack)
+
+    def _replayed(self, agent: str, frame: Frame, step: int) -> Routed:
+        """A replayer's message sent at episode step ``step``: that of ``lag`` steps before (at most back
+        to its join), at the pose it had then plus the pose noise of its report at ``step``."""
+        c = self.churn.live[agent]
+        old = replayed_index(c.attack, step, c.joined_step)  # type: ignore[arg-type]
+        now = frame if step == self._step else self.messages.frame(self._sequence, self._start + step)
+        report = self._reported[agent] if step == self._step else self.links.reports[agent][step]
+        noise = report - now.agent_poses[now.agent_index(c.world_id)]
+        then = self.messages.frame(self._sequence, self._start + old)
+        i = then.agent_index(c.world_id)
+        world = then.agent_poses[i] + noise
+        world[2] = wrap_angle(world[2])
+        index = None if old == self._step else self._start + old
+        return Routed((i, c.model, c.domain), se2_relative(frame.agent_poses[EGO_INDEX], world),
+                      self._nominal_std(agent), index)
 
     # -- poses ------------------------------------------------------------------------------
     def _nominal_std(self, agent: str) -> np.ndarray:
@@ -583,6 +613,9 @@ class HydraParallelEnv(ParallelEnv):
         self._reported = {}
         for a, c in self.churn.live.items():
             pose = frame.agent_poses[self._agent_index(a, frame)] + c.noise_state.sample()
+            lie = pose_lie(c.attack)  # type: ignore[arg-type]
+            if lie is not None:
+                pose = pose + lie
             pose[2] = wrap_angle(pose[2])
             self._reported[a] = pose
         if self.links is not None:
@@ -611,8 +644,10 @@ class HydraParallelEnv(ParallelEnv):
         return self._agent_index(agent, frame), c.model, c.domain
 
     def _message(self, agent: str, frame: Frame) -> Message:
-        """``agent``'s message of the frame last observed."""
-        return self.messages.message(self._sequence, self.frame_index, *self._member(agent, frame))
+        """The message ``agent`` sends at the frame last observed (an attacker's as it sends it)."""
+        now = self._routed(agent, frame, None)
+        index = self.frame_index if now.index is None else now.index
+        return self.messages.message(self._sequence, index, *now.member, attack=now.attack)
 
     def _ground_truth(self, frame: Frame) -> GroundTruth:
         """GT of the frame: what the ego's and every live collaborator's scans hit, in range."""
@@ -640,13 +675,14 @@ class HydraParallelEnv(ParallelEnv):
     def _collaborator_observation(self, agent: str, frame: Frame) -> dict[str, Any]:
         """``agent``'s boxes, the ego's local decoding of its map, its reported pose and claimed architecture."""
         m, cfg = self.messages, self.config
-        s, t, k = self._sequence, self.frame_index, cfg.max_boxes
-        member = self._member(agent, frame)
-        msg = m.message(s, t, *member)
+        s, k = self._sequence, cfg.max_boxes
+        now = self._routed(agent, frame, None)  # what it sends this frame (a replayer: an older frame)
+        t, member, attack = self.frame_index if now.index is None else now.index, now.member, now.attack
+        msg = m.message(s, t, *member, attack=attack)
         o = {
             **pack_detections("detections", msg.detections, k),
-            **pack_detections("local_detections", m.local_decoding(s, t, *member), k),
-            "pose": self._relative_reported(agent, frame).astype(np.float32),
+            **pack_detections("local_detections", m.local_decoding(s, t, *member, attack=attack), k),
+            "pose": now.reported.astype(np.float32),
             "architecture": architecture_index(msg.info),
         }
         budget = None if self.links is None else self.links.config.receive_budget_bytes
@@ -655,7 +691,7 @@ class HydraParallelEnv(ParallelEnv):
         if cfg.observe_route_bytes:
             o["route_bytes"] = sizes
         if cfg.observe_features:  # a read-only view of the cache here; what step/reset return is a copy
-            o["features"] = _read_only(m.adapted(s, t, *member).cpu().numpy().astype(np.float32, copy=False))
+            o["features"] = _read_only(m.adapted(s, t, *member, attack=attack).cpu().numpy().astype(np.float32, copy=False))
         return o
 
     def _route_bytes(self, agent: str, frame: Frame) -> np.ndarray:
@@ -685,6 +721,8 @@ class HydraParallelEnv(ParallelEnv):
         info = {"kind": c.kind, "model": c.model, "domain": c.domain, "entity": c.world_id,
                 "entity_type": str(frame.agent_types[i]), "true_pose": self._relative_true(agent, frame),
                 "true_world_pose": frame.agent_poses[i].copy(), "joined_step": c.joined_step}
+        if self._has_attackers:  # only where some kind attacks: honest configs' infos stay as they were
+            info["attack"] = None if c.attack is None else c.attack.kind  # type: ignore[attr-defined]
         self._last_privileged[agent] = info
         return {"truth": info}
 

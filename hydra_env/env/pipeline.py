@@ -45,6 +45,7 @@ from hydra_env.core.classes import CLASS_NAMES
 from hydra_env.core.detections import Detections
 from hydra_env.core.ranges import in_range
 from hydra_env.data.frame import Frame
+from hydra_env.env.attacks import ActiveAttack
 from hydra_env.env.messages import Member, MessageCache
 from hydra_env.env.types import EGO_INDEX, Alignment, Route
 from hydra_env.geometry.transforms import se2_compose, se2_relative
@@ -87,6 +88,7 @@ class Routed:
     nominal_std: np.ndarray  # (3,) x m, y m, yaw rad: the accuracy its localisation claims (its PoseNoise)
     index: int | None = None  # frame (in the sequence) its message carries, if not the request's: a late message
     codec: Codec | None = None  # the lossy codec its INTERMEDIATE map goes through (None: dense float32)
+    attack: ActiveAttack | None = None  # the attack that changes its message (None: honest; env/attacks.py)
 
 
 @dataclass(frozen=True)
@@ -194,23 +196,28 @@ def ego_alone(messages: MessageCache, sequence: int, index: int, domain: str) ->
 @torch.no_grad()
 def fuse_members(messages: MessageCache, sequence: int, index: int, domain: str, members: Sequence[Member],
                  poses: np.ndarray, indices: Sequence[int] | None = None,
-                 codecs: Sequence[Codec | None] | None = None) -> Detections:
+                 codecs: Sequence[Codec | None] | None = None,
+                 attacks: Sequence[ActiveAttack | None] | None = None) -> Detections:
     """The ego's collaborative path over its own map of frame ``index`` and ``members``' maps
     (adapted or aligned to its grid; of frames ``indices`` where given, late messages, else of
     ``index``) placed at ``poses`` ``(M, 3)`` (ego frame), through the message cache's stage-1 memo:
     a frame replayed with the same members and exact poses (clean or fixed-bias noise, as when
-    training a router) is fused once. ``codecs``: each member's lossy codec, or None (dense)."""
+    training a router) is fused once. ``codecs``: each member's lossy codec, or None (dense);
+    ``attacks``: each member's attack, or None (all honest)."""
     poses = np.ascontiguousarray(poses, dtype=np.float64)
     frames = [index] * len(members) if indices is None else list(indices)
     through = [None] * len(members) if codecs is None else list(codecs)
+    lies = [None] * len(members) if attacks is None else list(attacks)
 
     def fuse() -> Detections:
         ego_features = messages.ego_message(sequence, index, domain).features
-        maps = [messages.adapted(sequence, i, a, m, d, c) for i, (a, m, d), c in zip(frames, members, through)]
+        maps = [messages.adapted(sequence, i, a, m, d, c, attack=x)
+                for i, (a, m, d), c, x in zip(frames, members, through, lies)]
         return messages.collaborative.fuse(ego_features, maps, poses, messages.score_threshold)
 
     return messages.memoized_stage1(sequence, index, domain, members, poses, fuse,
-                                    None if indices is None else tuple(frames), None if codecs is None else tuple(through))
+                                    None if indices is None else tuple(frames), None if codecs is None else tuple(through),
+                                    None if attacks is None else tuple(lies))
 
 
 class FusionPipeline:
@@ -296,7 +303,9 @@ class FusionPipeline:
     # -- stages -----------------------------------------------------------------------------
     def _boxes(self, request: FusionRequest, agent: str) -> Detections:
         """``agent``'s own boxes (its base frame) of the frame its message carries, from its cached message."""
-        return self.messages.message(request.sequence, request.index_of(agent), *request.agents[agent].member).detections
+        routed = request.agents[agent]
+        return self.messages.message(request.sequence, request.index_of(agent), *routed.member,
+                                     attack=routed.attack).detections
 
     def _stage1(self, request: FusionRequest, inter: list[str], placed: dict[str, np.ndarray]) -> Detections:
         """The ego's map fused with the INTERMEDIATE agents' maps at their placements (without any,
@@ -308,9 +317,11 @@ class FusionPipeline:
         members = [request.agents[a].member for a in inter]
         late_ones = any(request.agents[a].index is not None for a in inter)
         lossy = any(request.agents[a].codec is not None for a in inter)
+        lying = any(request.agents[a].attack is not None for a in inter)
         fused = fuse_members(self.messages, s, t, domain, members, np.array([placed[a] for a in inter]),
                              [request.index_of(a) for a in inter] if late_ones else None,
-                             [request.agents[a].codec for a in inter] if lossy else None)
+                             [request.agents[a].codec for a in inter] if lossy else None,
+                             [request.agents[a].attack for a in inter] if lying else None)
         cfg = self.config
         if not cfg.stage1_box_classes:
             return fused

@@ -59,4 +59,5 @@ class Collaborator:
     leaves_step: int | None  # the step at whose end its lifetime is over (None: stays)
     noise_state: "object"  # a PoseNoiseProcess
     link: "object | None" = None  # its kind's own LinkConfig (AgentSpec.link), or None: EnvConfig.link
+    attack: "object | None" = None  # its stay's ActiveAttack (AgentSpec.attack; env/attacks.py), or None: honest
 
