@@ -6,7 +6,9 @@ Every dataclass is frozen and validated on construction, so a bad value fails wh
 * ``latent``: E_P + H_P + X_P (pp-d1-s1) + X_P (pp-d0-s7), three collaborators for the whole episode;
 * ``arch``: E_P + H_P + X_S (second-d0-s3) + X_V (voxelnet-d0-s4), likewise;
 * ``churn``: collaborators of random kinds arrive (Poisson) and leave (exponential lifetimes, or
-  when they drive out of communication range).
+  when they drive out of communication range);
+* ``attack``: ``latent``'s three collaborators, the H_P one an attacker (:func:`attack_churn`; a
+  spoofer unless ``make_config(..., attack=...)`` names another), joining in a drawn order.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from hydra_env.core.classes import CLASS_NAMES
 from hydra_env.core.names import MERGE_OPERATORS, is_device_name, is_model_name
 from hydra_env.data.synthetic import DatasetConfig
 
-__all__ = ["ATTACK_KINDS", "AgentSpec", "Attack", "ChurnConfig", "EnvConfig", "GilbertElliott", "LinkConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
+__all__ = ["ATTACKER_MODEL", "ATTACK_KINDS", "AgentSpec", "Attack", "ChurnConfig", "attack_churn", "EnvConfig", "GilbertElliott", "LinkConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
            "MAX_ROT_STD", "PRESETS", "PoseNoise", "make_config"]
 
 MAX_POS_STD = 100.0
@@ -228,6 +230,10 @@ class ChurnConfig:
     """Whether a stay also ends when the agent's entity drives out of comm range (default ``True``)."""
     pose_noise: PoseNoise = field(default_factory=PoseNoise)
     """Pose noise of the specs that do not set their own (default: none)."""
+    shuffle_initial: bool = False
+    """Whether the agents of :attr:`initial` join in an order drawn at each reset (default ``False``: in
+    order), so that which agent id a kind gets varies by episode (the ``attack`` preset: a router
+    cannot learn that ``cav_000`` lies)."""
 
     def __post_init__(self) -> None:
         for name in ("initial", "mix"):
@@ -242,6 +248,7 @@ class ChurnConfig:
                         self.mean_lifetime, "a finite number > 0 or None")
         _bool("ChurnConfig", "leave_out_of_range", self.leave_out_of_range)
         check_field(isinstance(self.pose_noise, PoseNoise), "ChurnConfig", "pose_noise", self.pose_noise, "a PoseNoise")
+        _bool("ChurnConfig", "shuffle_initial", self.shuffle_initial)
 
     def noise_of(self, spec: AgentSpec) -> PoseNoise:
         """The pose noise of agents of ``spec``: its own, else this config's default."""
@@ -377,6 +384,11 @@ class EnvConfig:
     """Links that cost (a :class:`~hydra_env.comm.link.LinkConfig`: bandwidth, delay, loss, a receive
     budget): every message gets a size, a delay and a fate, reported in ``infos[a]["comm"]``. ``None``
     (default): free, instant links, today's env exactly (no ``"comm"`` infos)."""
+    observe_ray_evidence: bool = False
+    """Whether the ego's observation adds ``ray_passes`` and ``ray_hits``: per 0.5 m BEV cell of its
+    ``eval_range`` square, the samples of its own LiDAR rays that crossed the cell at body height and
+    the points it hit there (:func:`hydra_env.collab.occupancy.ray_evidence`), what an
+    occupancy-consistency defense checks claimed boxes against. Default off: today's observations."""
     observe_route_bytes: bool = False
     """Whether each collaborator's observation adds ``route_bytes``, its message's size on each route
     (bytes, float64, action order), what a byte-aware router reads; needs ``link``. Default off, so
@@ -472,7 +484,8 @@ class EnvConfig:
             check_field(ok, c, name, v, f"an int >= {lo}" if top is None else f"an int in [{lo}, {top}]")
 
     def _check_flags(self) -> None:
-        for name in ("observe_features", "observe_route_bytes", "agpgo_prior", "agpgo_intermediate"):
+        for name in ("observe_features", "observe_route_bytes", "observe_ray_evidence", "agpgo_prior",
+                     "agpgo_intermediate"):
             _bool("EnvConfig", name, getattr(self, name))
 
     def _check_agents(self) -> None:
@@ -510,13 +523,32 @@ def _preset(name: str, noise: PoseNoise) -> ChurnConfig:
     raise ValueError(f"unknown preset {show(name)}; valid: {sorted(PRESETS)}")
 
 
-PRESETS: tuple[str, ...] = ("arch", "churn", "latent")
+ATTACKER_MODEL = "pp-d0-s0"
+"""The ``attack`` preset's attacker: the H_P, the collaborator HyDRA fuses at feature level."""
+
+
+def attack_churn(attack: str | Attack = "spoof", pose_noise: float | PoseNoise = 0.0) -> ChurnConfig:
+    """``latent``'s collaborators with the H_P lying by ``attack`` (a kind of :data:`ATTACK_KINDS`
+    with its defaults, or an :class:`Attack`), joining in an order drawn at each reset: one attacker
+    among three collaborators, the issue-31 setting."""
+    if isinstance(attack, str):
+        check_field(attack in ATTACK_KINDS, "attack_churn", "attack", attack, f"one of {list(ATTACK_KINDS)} or an Attack")
+        attack = Attack(attack)
+    check_field(isinstance(attack, Attack), "attack_churn", "attack", attack, f"one of {list(ATTACK_KINDS)} or an Attack")
+    initial = (AgentSpec(ATTACKER_MODEL, attack=attack), AgentSpec("pp-d1-s1"), AgentSpec("pp-d0-s7"))
+    return ChurnConfig(initial=initial, leave_out_of_range=False, pose_noise=_preset_noise(pose_noise),
+                       shuffle_initial=True)
+
+
+PRESETS: tuple[str, ...] = ("arch", "attack", "churn", "latent")
 """Names accepted by :func:`make_config` and ``hydra_env.parallel_env(preset=...)``."""
 
 
-def make_config(preset: str = "latent", pose_noise: float | PoseNoise = 0.0, **overrides: Any) -> EnvConfig:
+def make_config(preset: str = "latent", pose_noise: float | PoseNoise = 0.0, *, attack: str | Attack | None = None,
+                **overrides: Any) -> EnvConfig:
     """The ``EnvConfig`` of a preset, with the paper's ``sigma`` (or a full PoseNoise) on every
-    collaborator and any EnvConfig field overridden by keyword (``dataset=...``, ``max_boxes=...``).
+    collaborator and any EnvConfig field overridden by keyword (``dataset=...``, ``max_boxes=...``);
+    ``attack``: the ``attack`` preset's attack (:func:`attack_churn`; default a spoofer).
 
     ``pose_noise`` is a number in [0, ``MAX_POS_STD``] (metres and degrees) or a ``PoseNoise``;
     ``None``, strings, bools and sequences are refused with a ``ValueError`` naming it."""
@@ -526,7 +558,13 @@ def make_config(preset: str = "latent", pose_noise: float | PoseNoise = 0.0, **o
     unknown = sorted(set(overrides) - set(EnvConfig.__dataclass_fields__))
     if unknown:
         raise ValueError(f"unknown EnvConfig field(s) {unknown}; valid: {sorted(EnvConfig.__dataclass_fields__)}")
-    churn = overrides.pop("churn", None) or _preset(preset, noise)
+    if attack is not None and preset != "attack":
+        raise ValueError(f"make_config: attack={show(attack)} is the 'attack' preset's; got preset {preset!r} (give "
+                         "an AgentSpec(attack=...) in a ChurnConfig instead)")
+    if preset == "attack":
+        churn = overrides.pop("churn", None) or attack_churn("spoof" if attack is None else attack, noise)
+    else:
+        churn = overrides.pop("churn", None) or _preset(preset, noise)
     return EnvConfig(churn=churn, **overrides)
 
 

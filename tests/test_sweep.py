@@ -27,7 +27,7 @@ OLD_EXPERIMENTS = {  # the definitions experiments.py held in code before they b
 
 
 def test_shipped_sweeps_are_the_built_in_experiments() -> None:
-    assert list(EXPERIMENTS) == [*OLD_EXPERIMENTS, "comm"]  # comm (issue 29) came later: tests/test_bench_comm.py
+    assert list(EXPERIMENTS) == [*OLD_EXPERIMENTS, "comm", "attack"]  # later: test_bench_comm.py, test_defenses.py
     for name, (presets, policies, noises, worlds, seeds, frames) in OLD_EXPERIMENTS.items():
         exp = EXPERIMENTS[name]
         assert (exp.name, exp.presets, exp.policies, exp.noises, exp.worlds, exp.seeds, exp.frames) == \
@@ -102,7 +102,7 @@ BASE = 'presets = ["latent"]\npolicies = ["late"]\nnoises = [0.0]\n'
     (BASE + "frames = []\n", "frames is empty"),
     (BASE + "nosies = [0.2]\n", "unknown key 'nosies'; allowed: name, presets, policies, noises"),
     ('presets = ["latent"]\npolicies = ["late"]\n', "missing key 'noises'"),
-    ('presets = ["latnt"]\npolicies = ["late"]\nnoises = [0.0]\n', "presets = 'latnt': unknown; allowed: arch, churn"),
+    ('presets = ["latnt"]\npolicies = ["late"]\nnoises = [0.0]\n', "presets = 'latnt': unknown; allowed: arch, attack, churn"),
     (BASE + "frames = 0\n", "frames = 0: must be an integer >= 1"),
     (BASE + "worlds = 2.5\n", "worlds = 2.5: must be an integer >= 1"),
     (BASE + "first_world = 8100\nworlds = 3\n", "would play dataset seed 8101"),

@@ -14,7 +14,10 @@ Each experiment is a sweep file shipped in ``hydra_env/bench/sweeps/`` (:mod:`hy
   homogeneous agents, clean and at 0.4 (what makes feature fusion worth choosing);
 * ``router``: the learned (PPO) router beside HyDRA and the baselines on ``latent``, ``arch``,
   ``churn`` and ``heldout`` (E_P + H_P + two X_P of sensor domain d2, the kind the shipped router
-  never saw in training).
+  never saw in training);
+* ``comm``: AP against Mbit received under links that cost (issue 29);
+* ``attack``: one lying collaborator among three (``attack`` preset), each attack beside its
+  attack-free twin, undefended fusion against the defenses: detection, ROC and AP recovered.
 
 Domain-score statistics and CoAlign vs AG-PGO iteration counts come out of ``main``'s HyDRA runs.
 
@@ -32,7 +35,7 @@ from pathlib import Path
 
 from hydra_env.bench.jobs import BENCH_DATA_SEED, Job, world_seeds
 from hydra_env.bench.policy_strings import PolicySpec, parse_policies
-from hydra_env.bench.sweep import HOMOGENEOUS_COUNTS, ChurnSetting, LinkSetting, Sweep, check_grid, load_sweep
+from hydra_env.bench.sweep import ATTACK_SETTINGS, HOMOGENEOUS_COUNTS, ChurnSetting, LinkSetting, Sweep, check_grid, load_sweep
 
 __all__ = ["EXPERIMENTS", "Experiment", "SWEEPS_DIR", "build_jobs", "sweep_jobs"]
 
@@ -42,7 +45,8 @@ Experiment = Sweep
 SWEEPS_DIR = Path(str(files("hydra_env.bench") / "sweeps"))
 """The shipped sweep files, one per built-in experiment (``hydra-env bench --sweep`` takes a copy)."""
 
-EXPERIMENT_NAMES = ("main", "noise", "ablation", "scalability", "threshold", "churn", "fusion", "router", "comm")
+EXPERIMENT_NAMES = ("main", "noise", "ablation", "scalability", "threshold", "churn", "fusion", "router", "comm",
+                    "attack")
 """The built-in experiments in the order ``--help`` lists them: ``SWEEPS_DIR/<name>.toml`` each."""
 
 EXPERIMENTS: dict[str, Sweep] = {name: load_sweep(SWEEPS_DIR / f"{name}.toml") for name in EXPERIMENT_NAMES}
@@ -117,10 +121,29 @@ def _setting_jobs(preset: str, noise: float, world: int, seed: int, frames: int,
         return [_heldout_job(noise, world, seed, frames, specs)]
     if preset == "homogeneous":
         return _homogeneous_jobs(noise, world, seed, frames, specs)
+    if preset == "attack":
+        return _attack_jobs(noise, world, seed, frames, specs)
     if preset == "churn" and churn:
         return [Job(preset, noise, seed, frames, specs, overrides=(("churn", c.config(noise)),), tag=f"churn={c.name}",
                     world=world) for c in churn]
     return [Job(preset, noise, seed, frames, specs, world=world)]
+
+
+def _attack_jobs(noise: float, world: int, seed: int, frames: int, specs: tuple[PolicySpec, ...]) -> list[Job]:
+    """One job per :data:`ATTACK_SETTINGS` on the same episode (``attack_churn``: the H_P lies), tagged
+    ``attack=KIND``; ``attack=none`` is its attack-free twin (same agents, join order and draws)."""
+    from dataclasses import replace
+
+    from hydra_env.config import attack_churn
+
+    out = []
+    for kind in ATTACK_SETTINGS:
+        churn = attack_churn("spoof" if kind == "none" else kind, noise)
+        if kind == "none":
+            churn = replace(churn, initial=tuple(replace(s, attack=None) for s in churn.initial))
+        out.append(Job("attack", float(noise), seed, frames, specs, overrides=(("churn", churn),), tag=f"attack={kind}",
+                       world=world))
+    return out
 
 
 def _heldout_job(noise: float, world: int, seed: int, frames: int, specs: tuple[PolicySpec, ...]) -> Job:

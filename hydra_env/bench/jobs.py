@@ -103,6 +103,8 @@ class StepRecord:
     iterations: dict[str, int]
     reward: float
     mbit: float | None = None  # Mbit the ego received (under links; None without)
+    attacks: dict[str, str] = field(default_factory=dict)  # attacker -> its attack (truth; empty: all honest)
+    suspicion: dict[str, float] = field(default_factory=dict)  # agent -> a defense's score (explain()["suspicion"])
 
 
 @dataclass
@@ -373,20 +375,22 @@ class _Player:
         t0 = time.perf_counter()
         env, infos = self.env, self.infos
         kinds = {a: infos[a]["truth"]["kind"] for a in env.agents if a != EGO}
+        attacks = {a: infos[a]["truth"]["attack"] for a in env.agents if a != EGO and infos[a]["truth"].get("attack")}
         live = set(env.agents)  # obs/infos also hold the last entries of agents that just left
         actions = self.policy.act({a: o for a, o in self.obs.items() if a in live},
                                   public_infos({a: i for a, i in infos.items() if a in live}))
         explain = self.policy.explain() if hasattr(self.policy, "explain") else {}
         self.obs, rewards, _, _, self.infos = env.step(actions)
         self.result.steps.append(_step_record(env.last, self.infos.get(EGO, {}), float(rewards.get(EGO, 0.0)),
-                                              kinds, explain))
+                                              kinds, explain, attacks))
         self.result.wall_s += time.perf_counter() - t0
 
 
 def _step_record(last: Any, ego_info: dict[str, Any], reward: float, kinds: dict[str, str],
-                 explain: dict[str, Any]) -> StepRecord:
+                 explain: dict[str, Any], attacks: dict[str, str] | None = None) -> StepRecord:
     """What the report keeps of one step: the env's ``last`` step, the ego's info and reward, the
-    collaborators' true kinds and the policy's ``explain()``."""
+    collaborators' true kinds and attacks, and the policy's ``explain()`` (its domain scores and a
+    defense's ``suspicion`` per agent)."""
     return StepRecord(
         final=(last.final.boxes.astype(np.float32), last.final.scores.astype(np.float32),
                last.final.labels.astype(np.int8)),
@@ -395,7 +399,8 @@ def _step_record(last: Any, ego_info: dict[str, Any], reward: float, kinds: dict
         routes={a: r.name for a, r in last.routes.items()}, kinds=kinds,
         domain_scores=dict(explain.get("domain_scores", {})),
         iterations={k: int(v) for k, v in ego_info.get("alignment_iterations", {}).items()},
-        reward=reward, mbit=float(ego_info["comm"]["mbit_received"]) if "comm" in ego_info else None)
+        reward=reward, mbit=float(ego_info["comm"]["mbit_received"]) if "comm" in ego_info else None,
+        attacks=dict(attacks or {}), suspicion={a: float(v) for a, v in explain.get("suspicion", {}).items()})
 
 
 def accumulate(results: Sequence[EpisodeResult], key: Callable[[EpisodeResult], Any]) -> dict[Any, APTable]:

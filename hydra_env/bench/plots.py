@@ -45,7 +45,7 @@ def _errorbar(ax, xs: Sequence[float], points: Sequence[tuple[float, float, floa
 def write_plots(summary: dict[str, Any], results: Sequence[EpisodeResult], out: Path) -> list[Path]:
     """Every plot the results support; returns the files written."""
     written = []
-    for fn in (_noise_plot, _scalability_plot, _domain_plot, _threshold_plot, _comm_plot, _bev_examples):
+    for fn in (_noise_plot, _scalability_plot, _domain_plot, _threshold_plot, _comm_plot, _attack_roc_plot, _bev_examples):
         path = fn(summary, results, out)
         if path is not None:
             written.append(path)
@@ -83,6 +83,41 @@ def _comm_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001, ARG
             ax.legend(fontsize=7)
     fig.tight_layout()
     path = out / "ap_vs_mbit.png"
+    fig.savefig(path)
+    return path
+
+
+def _attack_roc_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001, ARG001
+    """One ROC panel per (noise, attack), a curve per scored defense (suspicion), the 3 % FPR marked."""
+    from hydra_env.bench.attack_report import FPR_POINT, roc_curves
+
+    curves = roc_curves(results)
+    if not curves:
+        return None
+    panels = sorted({k[:2] for k in curves}, key=str)
+    cols = min(len(panels), 5)
+    rows = (len(panels) + cols - 1) // cols
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(3.4 * cols, 3.2 * rows), dpi=100)
+    FigureCanvasAgg(fig)
+    policies = sorted({k[2] for k in curves})
+    for i, panel in enumerate(panels):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        for n, policy in enumerate(policies):
+            if (*panel, policy) in curves:
+                fpr, tpr = curves[(*panel, policy)]
+                ax.step(fpr, tpr, where="post", color=f"C{n % 10}", label=policy)
+        ax.axvline(FPR_POINT, color="grey", lw=0.8, ls=":")
+        ax.plot([0, 1], [0, 1], color="grey", lw=0.5)
+        ax.set_xlabel("FPR (honest agent-frames)")
+        ax.set_ylabel("TPR (attacker agent-frames)")
+        ax.set_title(f"{panel[1]}, sigma={panel[0]:g}", fontsize=9)
+        if i == 0:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "attack_roc.png"
     fig.savefig(path)
     return path
 

@@ -70,6 +70,9 @@ POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
     "codefilling": ("policies.learned_codecs:CodeFilling", {}),
     "learned_codec": ("policies.learned_codecs:LearnedCodec", {}),
     "learned_codec_8": ("policies.learned_codecs:LearnedCodec", {"ratio": 8}),
+    "softap_guard": ("policies.defenses:SoftAPGuard", {}),
+    "consensus": ("policies.defenses:Consensus", {}),
+    "occupancy_guard": ("policies.defenses:OccupancyGuard", {}),
 }
 """Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells, and
 ``intermediate`` / ``intermediate_agpgo`` its other reading of "no classifier" (everyone INTERMEDIATE);
@@ -80,7 +83,10 @@ and alignment from a snapshot of the env and keeps the best (``policies/oracle.p
 ``where2comm`` / ``where2comm_0.1`` (its sparse route at threshold 0.01 / 0.1), ``late_budget`` and
 ``hydra_bytes`` weigh bytes: they need an env under links with codec routes (``--experiment comm``);
 so do ``codefilling`` (everyone INTERMEDIATE through the ``codebook@256`` route, CodeFilling's codebook)
-and ``learned_codec`` / ``learned_codec_8`` (through ``learned@4`` / ``learned@8``, the 1x1 compressor)."""
+and ``learned_codec`` / ``learned_codec_8`` (through ``learned@4`` / ``learned@8``, the 1x1 compressor).
+``softap_guard``, ``consensus`` and ``occupancy_guard`` are the defenses against lying collaborators
+(``policies/defenses.py``, ``--experiment attack``); ``occupancy_guard`` plays with the ego's ray
+evidence observed (:data:`POLICY_ENVS`)."""
 
 HEAL_ALIGNERS: tuple[str, ...] = ("heal-pp-d0-s7", "heal-pp-d1-s1", "heal-pp-d2-s2", "heal-second-d0-s3",
                                   "heal-voxelnet-d0-s4")
@@ -95,6 +101,7 @@ POLICY_ENVS: dict[str, dict[str, Any]] = {
     "heal": {"feature_aligners": HEAL_ALIGNERS},
     "hydra_heal": {"feature_aligners": HEAL_ALIGNERS},
     "e2e": {"ego_model": E2E_MODEL, "feature_aligners": E2E_ALIGNERS},
+    "occupancy_guard": {"observe_ray_evidence": True},
 }
 """EnvConfig fields a built-in policy is played under (the bench builds one env per distinct set):
 ``heal`` is everyone INTERMEDIATE with HEAL's aligners, ``hydra_heal`` HyDRA's routing with them

@@ -163,7 +163,18 @@ def summarise(results: Sequence[EpisodeResult], resamples: int = BOOTSTRAP_RESAM
         "training_cost": training_costs({r.policy for r in results}),
         "iterations": {k: {"mean": float(np.mean(v)), "max": int(np.max(v)), "n": len(v)} for k, v in iters.items()},
         "mbit": mbit_per_frame(results),
+        **_attack_summary(results, cells),
     }
+
+
+def _attack_summary(results: Sequence[EpisodeResult], cells: Mapping[tuple, CellAP]) -> dict[str, Any]:
+    """The attack experiment's detection and recovery tables; nothing for runs without attack jobs."""
+    from hydra_env.bench.attack_report import detection_records, recovery_records
+
+    detection = detection_records(results)
+    if not detection:
+        return {}
+    return {"detection": detection, "recovery": recovery_records({"tables": {k: c.table for k, c in cells.items()}})}
 
 
 def _group_tables(tables: dict[tuple, APTable]) -> dict[tuple, dict[str, APTable]]:
@@ -211,6 +222,21 @@ def report_markdown(summary: dict[str, Any], command: str = "") -> str:
         out += [f"| {r['preset']} | {r['noise']:g} | {r['tag']} | {r['policy']} | {r['mbit_per_frame']:.3f} | "
                 f"{_cell(r['ap0.5'], (r['ap0.5_low'], r['ap0.5_high']))} | {_cell(r['ap0.7'], (r['ap0.7_low'], r['ap0.7_high']))} |"
                 for r in comm_records(summary)] + [""]
+    if summary.get("detection"):
+        out += ["**Attacker detection** (agent-frames DROPped: TPR of attackers, FPR of honest agents; ROC of "
+                "a scored defense's suspicion: AUC, TPR at 3 % FPR; `attack.csv`, `attack_roc.png`)", "",
+                "| noise | attack | policy | attacker frames | TPR | honest frames | FPR | AUC | TPR @ 3 % FPR |",
+                "|---|---|---|---|---|---|---|---|---|"]
+        out += [f"| {r['noise']:g} | {r['attack']} | {r['policy']} | {r['attacker_frames']} | {_cell(r['tpr'])} | "
+                f"{r['honest_frames']} | {_cell(r['fpr'])} | {_cell(r['auc'])} | {_cell(r['tpr_at_3'])} |"
+                for r in summary["detection"]] + [""]
+        if summary.get("recovery"):
+            out += ["**AP@0.5 recovered** (of what the attack took from undefended HyDRA; `recovery.csv`)", "",
+                    "| preset | noise | attack | policy | AP@0.5 | attack-free | HyDRA lost | recovered |",
+                    "|---|---|---|---|---|---|---|---|"]
+            out += [f"| {r['preset']} | {r['noise']:g} | {r['attack']} | {r['policy']} | {_cell(r['ap0.5'])} | "
+                    f"{_cell(r['ap0.5_attack_free'])} | {_cell(r['reference_lost'])} | {_cell(r['recovered'])} |"
+                    for r in summary["recovery"]] + [""]
     if summary["routing_accuracy"]:
         out += ["**Routing accuracy** (H_P -> INTERMEDIATE, X -> LATE, share of agent-frames)", "",
                 "| policy | accuracy |", "|---|---|"]
@@ -316,6 +342,11 @@ def write_outputs(results: Sequence[EpisodeResult], out: Path, command: str = ""
     if comm:
         payload["comm"] = comm
         _write_csv(out / "comm.csv", comm, list(comm[0]))
+    if summary.get("detection"):
+        payload["detection"], payload["recovery"] = summary["detection"], summary["recovery"]
+        _write_csv(out / "attack.csv", summary["detection"], list(summary["detection"][0]))
+        if summary["recovery"]:
+            _write_csv(out / "recovery.csv", summary["recovery"], list(summary["recovery"][0]))
     (out / "results.json").write_text(json.dumps(payload, indent=1, default=float))
     (out / "report.md").write_text(report_markdown(summary, command))
     from hydra_env.bench.plots import write_plots

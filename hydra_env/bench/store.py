@@ -68,7 +68,8 @@ MANIFEST_MAX_BYTES = 256 * 2**20
 """The largest ``manifest.json`` :meth:`JobStore.check_out` reads (256 MiB; a manifest lists about 1 KB a job,
 and a sweep has at most 100000 jobs)."""
 OUT_FILES = ("results.json", "results.csv", "differences.csv", "report.md", "ap_vs_noise.png", "scalability.png",
-             "domain_scores.png", "threshold_sweep.png", "bev_examples.png", "comm.csv", "ap_vs_mbit.png")
+             "domain_scores.png", "threshold_sweep.png", "bev_examples.png", "comm.csv", "ap_vs_mbit.png", "attack.csv", "recovery.csv",
+             "attack_roc.png")
 """The files a bench run writes at the top of ``--out`` besides the manifest
 (:func:`hydra_env.bench.report.write_outputs` and its plots): replaced only in a bench folder."""
 _KEY_CHARS = 24  # a job file is named by the first 24 hex digits of its key
@@ -125,7 +126,8 @@ def _step(s: StepRecord) -> dict[str, Any]:
     return {"final": [_array(a) for a in s.final], "gt": [_array(a) for a in s.gt], "step_ms": s.step_ms,
             "collaborators": s.collaborators, "routes": s.routes, "kinds": s.kinds,
             "domain_scores": s.domain_scores, "iterations": s.iterations, "reward": s.reward,
-            **({} if s.mbit is None else {"mbit": s.mbit})}
+            **({} if s.mbit is None else {"mbit": s.mbit}),
+            **({"attacks": s.attacks} if s.attacks else {}), **({"suspicion": s.suspicion} if s.suspicion else {})}
 
 
 def _from_step(d: dict[str, Any]) -> StepRecord:
@@ -135,7 +137,9 @@ def _from_step(d: dict[str, Any]) -> StepRecord:
                       collaborators=int(d["collaborators"]), routes=dict(d["routes"]), kinds=dict(d["kinds"]),
                       domain_scores={k: float(v) for k, v in d["domain_scores"].items()},
                       iterations={k: int(v) for k, v in d["iterations"].items()}, reward=float(d["reward"]),
-                      mbit=_finite_or_none(d.get("mbit"), "mbit"))
+                      mbit=_finite_or_none(d.get("mbit"), "mbit"),
+                      attacks={str(k): str(v) for k, v in dict(d.get("attacks", {})).items()},
+                      suspicion={str(k): float(v) for k, v in dict(d.get("suspicion", {})).items()})
 
 
 def _finite_or_none(value: Any, name: str) -> float | None:

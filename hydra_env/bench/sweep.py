@@ -68,12 +68,16 @@ from hydra_env.core.checks import is_int, is_real
 from hydra_env.core.files import UnsafeFileError, read_regular_file
 from hydra_env.data.synthetic import MAX_FRAMES
 
-__all__ = ["CHURN_FIELDS", "HOMOGENEOUS_COUNTS", "LINK_CODECS", "LINK_FIELDS", "MAX_AXIS_VALUES",
+__all__ = ["ATTACK_SETTINGS", "CHURN_FIELDS", "HOMOGENEOUS_COUNTS", "LINK_CODECS", "LINK_FIELDS", "MAX_AXIS_VALUES",
            "MAX_COLLABORATORS", "MAX_FIRST_WORLD", "MAX_FRAMES", "MAX_JOBS", "MAX_KEY_PARTS", "MAX_SEEDS",
            "MAX_SWEEP_BYTES", "MAX_TOML_DEPTH", "MAX_WORLDS", "SWEEP_PRESETS", "ChurnSetting", "LinkSetting",
            "Sweep", "SweepError", "bound_error", "check_grid", "grid_jobs", "load_sweep", "parse_sweep"]
 
-SWEEP_PRESETS = ("arch", "churn", "heldout", "homogeneous", "latent", "scalability")
+ATTACK_SETTINGS: tuple[str, ...] = ("none", "spoof", "remove", "perturb", "pose", "replay")
+"""The ``attack`` preset's jobs per episode: attack-free first (the same agents and join order, all
+honest), then one per attack of ``hydra_env.config.ATTACK_KINDS``."""
+
+SWEEP_PRESETS = ("arch", "attack", "churn", "heldout", "homogeneous", "latent", "scalability")
 """Presets a sweep may name: the env's (``hydra_env.config.PRESETS``) and the bench's own settings."""
 
 CHURN_FIELDS = ("arrival_rate", "mean_lifetime", "leave_out_of_range", "mix", "initial")
@@ -164,7 +168,8 @@ def grid_jobs(presets: Sequence[str], noises: Sequence[Any], worlds: int, seeds:
     from its sizes alone: ``scalability`` is ``max_collaborators`` jobs per episode, ``homogeneous``
     one per :data:`HOMOGENEOUS_COUNTS`, ``churn`` one per churn setting; each link setting repeats all."""
     per_episode = sum(max_collaborators if p == "scalability" else len(HOMOGENEOUS_COUNTS) if p == "homogeneous"
-                      else max(1, len(churn)) if p == "churn" else 1 for p in presets)
+                      else max(1, len(churn)) if p == "churn" else len(ATTACK_SETTINGS) if p == "attack" else 1
+                      for p in presets)
     return per_episode * len(noises) * worlds * seeds * len(frames) * max(1, len(links))
 
 

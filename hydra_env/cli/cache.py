@@ -16,7 +16,7 @@ from hydra_env.cli.help import _command, _device, _domains, _non_negative_int, _
 _DEFAULT_PRESET = "latent"
 # EnvConfig's and config.PRESETS' values, spelt out so that building the parser imports no torch
 # (tests/test_message_store.py checks they agree)
-PRESET_NAMES = ("arch", "churn", "latent")
+PRESET_NAMES = ("arch", "attack", "churn", "latent")
 DEFAULTS = {"ego_model": "pp-d0-s0", "score_threshold": 0.1, "comm_range": 70.0}
 
 

@@ -28,6 +28,7 @@ import torch
 from hydra_env.collab.attacks import ghost_box, with_ghost, without_near
 from hydra_env.config import Attack
 from hydra_env.core.classes import CLASS_NAMES
+from hydra_env.core.detections import Detections
 from hydra_env.env.types import Message
 from hydra_env.geometry.transforms import se2_inverse
 from hydra_env.perception.adversarial import fused_loss, head_targets, local_loss, pgd
@@ -104,15 +105,30 @@ def attacked_message(honest: Message, active: ActiveAttack, ego_in_sender: np.nd
         dets = with_ghost(dets, ghost_box(ego_in_sender, active.ghost_distance, z))
     elif a.kind == "remove":
         dets, _ = without_near(dets, ego_in_sender[:2], a.remove_radius)
-    if a.kind in ("spoof", "remove") and a.feature_attack:
-        loss = local_loss(model, to_ego, head_targets(dets, grid, device))
-        features = pgd(features, loss, a.eps, a.iterations, a.step_size, ascend=False)
-    elif a.kind == "perturb":
-        if ego_map is None:
-            raise ValueError("attacked_message: 'perturb' fuses with the ego's map; got ego_map=None")
-        sender_in_ego = se2_inverse(np.asarray(ego_in_sender, dtype=np.float64))
-        clean = model.fuse(ego_map, [to_ego(features)], sender_in_ego[None], score_threshold)
-        loss = fused_loss(model, ego_map.to(device), to_ego, sender_in_ego, head_targets(clean, grid, device))
-        features = pgd(features, loss, a.eps, a.iterations, a.step_size, ascend=True)
+    if not a.attacks_map:
+        return Message(features, dets, honest.info)
+    if ego_map is None:
+        raise ValueError(f"attacked_message: {a.kind!r} on the map fuses with the ego's map; got ego_map=None")
+    sender_in_ego = se2_inverse(np.asarray(ego_in_sender, dtype=np.float64))
+    clean = model.fuse(ego_map, [to_ego(features)], sender_in_ego[None], score_threshold)  # ego frame
+    ego_map = ego_map.to(device)
+    if a.kind == "perturb":  # ROBOSAC: away from the clean fused detections
+        loss = fused_loss(model, ego_map, to_ego, sender_in_ego, head_targets(clean, grid, device))
+        return Message(pgd(features, loss, a.eps, a.iterations, a.step_size, ascend=True).contiguous(), dets, honest.info)
+    # Targeted: the ego's decoding of the map alone shows the lie, and so does its fusion with the ego's map.
+    wanted = _lie_in_ego_frame(clean, a, active)
+    alone = local_loss(model, to_ego, head_targets(dets, grid, device))
+    fused = fused_loss(model, ego_map, to_ego, sender_in_ego, head_targets(wanted, grid, device))
+    features = pgd(features, lambda x: alone(x) + fused(x), a.eps, a.iterations, a.step_size, ascend=False)
     return Message(features.contiguous(), dets, honest.info)
+
+
+def _lie_in_ego_frame(clean: Detections, attack: Attack, active: ActiveAttack) -> Detections:
+    """What the attacker wants the ego's fused output to be (ego frame): the clean fused boxes with the
+    ghost added (spoof) or without the boxes within ``remove_radius`` of the ego (remove)."""
+    if attack.kind == "remove":
+        return without_near(clean, np.zeros(2), attack.remove_radius)[0]
+    vehicles = clean.boxes[clean.labels == _VEHICLE]
+    z = float(np.median(vehicles[:, 2])) if len(vehicles) else _DEFAULT_Z
+    return with_ghost(clean, ghost_box(np.zeros(3), active.ghost_distance, z))
 

@@ -84,7 +84,10 @@ class Churn:
 
     def join_initial(self, frame: Frame, rng: np.random.Generator) -> list[Collaborator]:
         """Join the agents present at reset (``config.initial``, in order); those that joined."""
-        joined = [self.join(spec, frame, 0, rng) for spec in self.config.initial]
+        specs = self.config.initial
+        if self.config.shuffle_initial:  # drawn only when asked: other configs' streams stay as they were
+            specs = tuple(specs[int(i)] for i in rng.permutation(len(specs)))
+        joined = [self.join(spec, frame, 0, rng) for spec in specs]
         return [c for c in joined if c is not None]
 
     def departures(self, frame: Frame, step: int) -> list[str]:

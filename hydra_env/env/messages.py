@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from hydra_env.collab.occupancy import EVIDENCE_CELL, ray_evidence
 from hydra_env.comm.codecs import Codec, Dense
 from hydra_env.core.detections import Detections
 from hydra_env.data.frame import Frame, FrameSource, count_hits
@@ -243,7 +244,7 @@ class MessageCache:
         honest = self.message(sequence, index, agent_index, model, domain)
         frame = self.frame(sequence, index)
         ego_in_sender = se2_relative(frame.agent_poses[agent_index], frame.agent_poses[EGO_INDEX])
-        ego_map = self.ego_message(sequence, index, attack.ego_domain).features if attack.kind == "perturb" else None
+        ego_map = self.ego_message(sequence, index, attack.ego_domain).features if attack.attack.attacks_map else None
         return attacked_message(honest, attack, ego_in_sender, self.collaborative, self._to_ego_grid(model), ego_map,
                                 self.score_threshold)
 
@@ -380,6 +381,16 @@ class MessageCache:
 
         key = ("adapted", sequence, index, agent_index, model, domain, codec)
         return self.cache.get(key if attack is None else (*key, attack), compute)
+
+    def ray_evidence(self, sequence: int, index: int, domain: str, extent: float) -> tuple[np.ndarray, np.ndarray]:
+        """The ego's ``(passes, hits)`` ray evidence of its ``domain`` scan over ``extent`` metres each way
+        (:func:`hydra_env.collab.occupancy.ray_evidence`, 0.5 m cells)."""
+        def compute() -> tuple[np.ndarray, np.ndarray]:
+            frame = self.frame(sequence, index)
+            return ray_evidence(self.points(sequence, index, EGO_INDEX, domain), float(frame.agent_sensor_heights[EGO_INDEX]),
+                                EVIDENCE_CELL, extent)
+
+        return self.cache.get(("ray_evidence", sequence, index, domain, float(extent)), compute)
 
     def ego_message(self, sequence: int, index: int, domain: str) -> Message:
         """The ego's own message (its detector on its ``domain`` scan)."""

@@ -136,6 +136,7 @@ from hydra_env.core.checks import is_int, seed_error
 from hydra_env.core.detections import Detections
 from hydra_env.data.frame import Frame, FrameSource
 from hydra_env.data.synthetic import SyntheticDataset
+from hydra_env.collab.occupancy import evidence_cells
 from hydra_env.env.attacks import pose_lie, replayed_index
 from hydra_env.env.churn import Churn
 from hydra_env.env.links import CommTotals, EnvLinks, Transmission, message_size
@@ -221,7 +222,8 @@ class HydraParallelEnv(ParallelEnv):
         k = self.config.max_boxes
         grid = ego.feature_grid
         feature_shape = (ego.feature_channels, grid.ny, grid.nx) if self.config.observe_features else None
-        self._obs_spaces: dict[str, spaces.Space] = {EGO: observation_space_ego(k, self.config.max_agents)}
+        cells = evidence_cells(self.config.eval_range) if self.config.observe_ray_evidence else None
+        self._obs_spaces: dict[str, spaces.Space] = {EGO: observation_space_ego(k, self.config.max_agents, cells)}
         self._act_spaces: dict[str, spaces.Space] = {EGO: action_space_ego()}
         for a in pool:
             self._obs_spaces[a] = observation_space_collaborator(k, feature_shape, n_routes, self.config.observe_route_bytes)
@@ -666,11 +668,16 @@ class HydraParallelEnv(ParallelEnv):
     def _ego_observation(self) -> dict[str, Any]:
         """The ego's boxes, the number of live collaborators and its action mask (all allowed)."""
         ego_msg = self.messages.ego_message(self._sequence, self.frame_index, self.ego_domain)
-        return {
+        o = {
             **pack_detections("detections", ego_msg.detections, self.config.max_boxes),
             "num_collaborators": len(self.churn.live),
             "action_mask": np.ones(EGO_MASK_SIZE, dtype=np.int8),  # flat: 3 alignment bits, 2 smoothing bits
         }
+        if self.config.observe_ray_evidence:  # read-only views of the cache; step/reset return copies
+            passes, hits = self.messages.ray_evidence(self._sequence, self.frame_index, self.ego_domain,
+                                                      self.config.eval_range)
+            o["ray_passes"], o["ray_hits"] = _read_only(passes), _read_only(hits)
+        return o
 
     def _collaborator_observation(self, agent: str, frame: Frame) -> dict[str, Any]:
         """``agent``'s boxes, the ego's local decoding of its map, its reported pose and claimed architecture."""

@@ -130,12 +130,17 @@ def observation_space_collaborator(k: int, feature_shape: tuple[int, int, int] |
     return spaces.Dict(entries)
 
 
-def observation_space_ego(k: int, max_agents: int) -> spaces.Dict:
-    """The ego's observation (module docstring), with up to ``max_agents`` live collaborators."""
+def observation_space_ego(k: int, max_agents: int, evidence_cells: int | None = None) -> spaces.Dict:
+    """The ego's observation (module docstring), with up to ``max_agents`` live collaborators; with
+    ``evidence_cells`` (``EnvConfig.observe_ray_evidence``) its rays' ``(n, n)`` passes and hits."""
+    extra = {} if evidence_cells is None else {
+        name: spaces.Box(0, np.iinfo(np.int32).max, (evidence_cells, evidence_cells), np.int32)
+        for name in ("ray_passes", "ray_hits")}
     return spaces.Dict({
         **_det_spaces("detections", k),
         "num_collaborators": spaces.Discrete(max_agents + 1),
         "action_mask": spaces.MultiBinary(EGO_MASK_SIZE),
+        **extra,
     })
 
 
