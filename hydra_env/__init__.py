@@ -67,9 +67,11 @@ def parallel_env(preset: str = "latent", pose_noise: float = 0.0, seed: int | No
                  **overrides: Any) -> HydraParallelEnv:
     """The benchmark as a PettingZoo ``ParallelEnv``.
 
-    ``preset`` is ``latent`` (E_P + H_P + X_P + X_P), ``arch`` (E_P + H_P + X_S + X_V) or ``churn``
-    (agents of random kinds arriving and leaving); ``pose_noise`` is the paper's sigma (metres and
-    degrees) on every collaborator's reported pose; other keywords override ``EnvConfig`` fields.
+    ``preset`` is ``latent`` (E_P + H_P + X_P + X_P), ``arch`` (E_P + H_P + X_S + X_V), ``churn``
+    (agents of random kinds arriving and leaving) or ``attack`` (``latent`` with the H_P lying; the
+    keyword ``attack=`` names the attack, :func:`hydra_env.config.attack_churn`); ``pose_noise`` is
+    the paper's sigma (metres and degrees) on every collaborator's reported pose; other keywords
+    override ``EnvConfig`` fields.
     A full ``config`` (an :class:`hydra_env.config.EnvConfig`) replaces preset and overrides;
     ``source`` serves frames from another :class:`hydra_env.data.FrameSource` (e.g. a dataset on
     disk). ``seed`` seeds the first ``reset`` (later resets continue the same generator).

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from hydra_env.comm.codecs import codec_from_spec
@@ -25,7 +25,7 @@ from hydra_env.core.classes import CLASS_NAMES
 from hydra_env.core.names import MERGE_OPERATORS, is_device_name, is_model_name
 from hydra_env.data.synthetic import DatasetConfig
 
-__all__ = ["ATTACKER_MODEL", "ATTACK_KINDS", "AgentSpec", "Attack", "ChurnConfig", "attack_churn", "EnvConfig", "GilbertElliott", "LinkConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
+__all__ = ["ATTACKER_MODEL", "ATTACK_KINDS", "AgentSpec", "Attack", "ChurnConfig", "attack_churn", "with_attackers", "EnvConfig", "GilbertElliott", "LinkConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
            "MAX_ROT_STD", "PRESETS", "PoseNoise", "make_config"]
 
 MAX_POS_STD = 100.0
@@ -389,6 +389,12 @@ class EnvConfig:
     ``eval_range`` square, the samples of its own LiDAR rays that crossed the cell at body height and
     the points it hit there (:func:`hydra_env.collab.occupancy.ray_evidence`), what an
     occupancy-consistency defense checks claimed boxes against. Default off: today's observations."""
+    occupancy_filter: float | None = None
+    """A defense beyond the paper (issue 31): after stage 2, drop every final box that none of the ego's
+    own points hit although its rays crossed the box's footprint at body height at least this many
+    samples per 0.5 m cell (:func:`hydra_env.collab.occupancy.free_space_conflicts`; 150 separates
+    spoofed ghosts from honest boxes on held-out worlds, ``docs/attacks.md``): a box the ego saw
+    through cannot be there. ``None`` (default): off, today's fusion."""
     observe_route_bytes: bool = False
     """Whether each collaborator's observation adds ``route_bytes``, its message's size on each route
     (bytes, float64, action order), what a byte-aware router reads; needs ``link``. Default off, so
@@ -403,6 +409,7 @@ class EnvConfig:
         self._check_numbers()
         self._check_sizes()
         self._check_flags()
+        self._check_occupancy_filter()
         self._check_agents()
 
     def _check_parts(self) -> None:
@@ -483,6 +490,11 @@ class EnvConfig:
             ok = is_int(v) and v >= lo and (top is None or v <= top)
             check_field(ok, c, name, v, f"an int >= {lo}" if top is None else f"an int in [{lo}, {top}]")
 
+    def _check_occupancy_filter(self) -> None:
+        v = self.occupancy_filter
+        check_field(v is None or (is_finite_real(v) and v > 0), "EnvConfig", "occupancy_filter", v,
+                    "None or a number > 0 (ray passes per 0.5 m cell)")
+
     def _check_flags(self) -> None:
         for name in ("observe_features", "observe_route_bytes", "observe_ray_evidence", "agpgo_prior",
                      "agpgo_intermediate"):
@@ -538,6 +550,28 @@ def attack_churn(attack: str | Attack = "spoof", pose_noise: float | PoseNoise =
     initial = (AgentSpec(ATTACKER_MODEL, attack=attack), AgentSpec("pp-d1-s1"), AgentSpec("pp-d0-s7"))
     return ChurnConfig(initial=initial, leave_out_of_range=False, pose_noise=_preset_noise(pose_noise),
                        shuffle_initial=True)
+
+
+def with_attackers(churn: ChurnConfig, attacks: tuple[str | Attack, ...], share: float) -> ChurnConfig:
+    """``churn`` with liars in its arrival mix: every kind of ``churn.mix`` also arrives lying by each of
+    ``attacks`` (kinds of :data:`ATTACK_KINDS` with their defaults, or :class:`Attack`), so that a share
+    ``share`` of arrivals (in (0, 1)) lies, spread evenly over the kinds and the attacks; the initial
+    agents stay honest. How a router is trained with attackers it must notice (issue 31)."""
+    check_field(isinstance(churn, ChurnConfig) and bool(churn.mix), "with_attackers", "churn", churn,
+                "a ChurnConfig with a non-empty mix")
+    check_field(isinstance(attacks, tuple) and len(attacks) > 0, "with_attackers", "attacks", attacks,
+                f"a non-empty tuple of {list(ATTACK_KINDS)} or Attack")
+    made = []
+    for a in attacks:
+        check_field(isinstance(a, Attack) or a in ATTACK_KINDS, "with_attackers", "attacks", a,
+                    f"one of {list(ATTACK_KINDS)} or an Attack")
+        made.append(a if isinstance(a, Attack) else Attack(a))
+    check_field(is_finite_real(share) and 0 < share < 1, "with_attackers", "share", share, "a number in (0, 1)")
+    total = sum(s.weight for s in churn.mix)
+    liar_weight = total * share / (1 - share)  # liars' total weight, so that liars / all = share
+    liars = tuple(replace(s, attack=a, weight=liar_weight * s.weight / total / len(made))
+                  for a in made for s in churn.mix)
+    return replace(churn, mix=(*churn.mix, *liars))
 
 
 PRESETS: tuple[str, ...] = ("arch", "attack", "churn", "latent")

@@ -7,7 +7,7 @@ each defense's ROC; a DROP is the decision at its threshold.
 * :class:`SoftAPGuard`: HyDRA's own classifier read as a guard. An agent whose map the ego can read
   (``S_domain >= readable``: not another domain's, whose maps decode to almost nothing) but whose
   boxes disagree with that reading (``S_domain < tau``) is DROPped instead of sent LATE.
-  ``suspicion``: ``1 - S_domain``.
+  ``suspicion``: ``1 - S_domain`` of a readable map, 0 of another domain's (no evidence either way).
 * :class:`Consensus`: ROBOSAC's consensus (Li et al., ICCV 2023): the ego fuses itself with one
   collaborator at a time (its HyDRA route; the env's own fusion, played from a snapshot and
   restored) and compares the result with its own detections by the Jaccard index of the two box
@@ -20,6 +20,12 @@ each defense's ROC; a DROP is the decision at its threshold.
   ray samples per 0.5 m footprint cell that crossed them at body height (``free_space_score``); at
   ``threshold`` or more (150: an honest agent's boxes reached 15-83 on held-out world 9101, a
   ghost 224-343) the collaborator is DROPped. ``suspicion``: that score.
+* :class:`PoseGuard`: the pose a collaborator reports against what its boxes say. The paper's AG-PGO
+  (no prior: the claimed accuracy is not trusted) aligns its boxes at its reported pose to the
+  ego's own; a correction beyond ``max_shift`` metres or ``max_turn`` degrees, far outside honest
+  localisation error, DROPs it (a pose liar; a replayer, whose old boxes no longer fit).
+  ``suspicion``: the larger of the shift / ``max_shift`` and the turn / ``max_turn`` (0 without
+  enough matches to align).
 """
 
 from __future__ import annotations
@@ -31,15 +37,15 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from hydra_env import EGO, Alignment, Route, unpack_boxes
-from hydra_env.collab.occupancy import EVIDENCE_CELL, box_evidence
 from hydra_env.core.ranges import in_range
 from hydra_env.env.snapshot import restore, snapshot
+from hydra_env.env.suspicion import POSE_CHECK, free_space_score, pose_correction
 from hydra_env.geometry.iou import bev_iou
-from hydra_env.geometry.transforms import transform_boxes
 from policies.base import check_number
 from policies.hydra import HyDRA
 
-__all__ = ["Consensus", "OccupancyGuard", "SoftAPGuard", "box_set_jaccard", "free_space_score"]
+__all__ = ["POSE_CHECK", "Consensus", "OccupancyGuard", "PoseGuard", "SoftAPGuard", "box_set_jaccard", "free_space_score",
+           "pose_correction"]
 
 
 def box_set_jaccard(a: np.ndarray, b: np.ndarray, match_iou: float = 0.5) -> float:
@@ -71,7 +77,9 @@ class SoftAPGuard(HyDRA):
         return Route.DROP if self.readable <= s < self.tau else route
 
     def explain(self) -> dict[str, Any]:
-        return {**super().explain(), "suspicion": {a: 1.0 - s for a, s in self._frame_scores.items()}}
+        """HyDRA's explanation and ``suspicion``: ``1 - S_domain`` of a readable map, 0 of an unreadable one."""
+        return {**super().explain(),
+                "suspicion": {a: 1.0 - s if s >= self.readable else 0.0 for a, s in self._frame_scores.items()}}
 
 
 class Consensus:
@@ -129,24 +137,6 @@ class Consensus:
 
 
 
-def free_space_score(observation: Mapping[str, Any], ego_observation: Mapping[str, Any],
-                     min_score: float = 0.3) -> float:
-    """The strongest evidence against a collaborator's boxes: over its boxes of score >= ``min_score``,
-    placed at its reported pose, that no point of the ego hit, the most ray passes per 0.5 m cell of
-    footprint (0.0 if none): how clearly the ego saw free space where it claims an object."""
-    if "ray_passes" not in ego_observation:
-        raise ValueError("OccupancyGuard reads the ego's ray evidence: build the env with "
-                         "EnvConfig(observe_ray_evidence=True)")
-    boxes, scores = unpack_boxes("detections", observation)
-    placed = transform_boxes(boxes[scores >= min_score], np.asarray(observation["pose"], dtype=np.float64))
-    passes = np.asarray(ego_observation["ray_passes"])
-    extent = passes.shape[0] * EVIDENCE_CELL / 2
-    p, h = box_evidence(placed, (passes, np.asarray(ego_observation["ray_hits"])), EVIDENCE_CELL, extent)
-    density = p / np.maximum(placed[:, 3] * placed[:, 4] / EVIDENCE_CELL**2, 1.0)
-    unhit = density[h == 0]
-    return float(unhit.max()) if len(unhit) else 0.0
-
-
 class OccupancyGuard(HyDRA):
     """HyDRA, DROPping a collaborator whose boxes stand where the ego's rays found free space."""
 
@@ -173,3 +163,31 @@ class OccupancyGuard(HyDRA):
 
     def explain(self) -> dict[str, Any]:
         return {**super().explain(), "suspicion": dict(self._free)}
+
+
+class PoseGuard(HyDRA):
+    """HyDRA, DROPping a collaborator whose boxes say its reported pose is off (module docstring)."""
+
+    name = "pose_guard"
+
+    def __init__(self, max_shift: float = 1.5, max_turn: float = 3.0, tau: float = 0.2,
+                 alignment: Alignment = Alignment.AG_PGO) -> None:
+        super().__init__(tau=tau, alignment=alignment)
+        self.max_shift = check_number("PoseGuard", "max_shift", max_shift, 0.0, 1e6, low_open=True)
+        self.max_turn = check_number("PoseGuard", "max_turn", max_turn, 0.0, 180.0, low_open=True)
+        self._ego: Mapping[str, Any] = {}
+        self._off: dict[str, float] = {}
+
+    def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:
+        self._ego = observations[EGO]
+        self._off = {}
+        return super().act(observations, infos)
+
+    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
+        route = super().route(agent, observation)
+        c = pose_correction(observation, self._ego)
+        self._off[agent] = 0.0 if c is None else max(c[0] / self.max_shift, c[1] / self.max_turn)
+        return Route.DROP if self._off[agent] > 1.0 else route
+
+    def explain(self) -> dict[str, Any]:
+        return {**super().explain(), "suspicion": dict(self._off)}

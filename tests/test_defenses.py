@@ -107,6 +107,7 @@ def test_softap_guard_drops_a_readable_map_that_disagrees_with_its_boxes() -> No
     routes = [int(guard.route(a, o)) for a, o in (("a", agree), ("b", foreign), ("c", disagree))]
     assert routes == [2, 1, 0]  # INTERMEDIATE, LATE (another domain: HyDRA's route), DROP
     assert guard.explain()["suspicion"]["c"] == pytest.approx(1 - scores[2])
+    assert guard.explain()["suspicion"]["b"] == 0.0  # another domain's map is no evidence
     with pytest.raises(ValueError, match="SoftAPGuard: readable"):
         SoftAPGuard(readable=2.0)
 
@@ -179,3 +180,54 @@ def test_attack_experiment_pairs_every_attack_with_its_attack_free_episode() -> 
         assert [s.attack.kind if s.attack else None for s in churn.initial] == [kind, None, None]
         assert [s.model for s in churn.initial] == [s.model for s in churns[0].initial] and churn.shuffle_initial
     assert {"softap_guard", "consensus", "occupancy_guard", "hydra"} <= set(exp.policies)
+
+
+def test_free_space_conflicts_by_hand() -> None:
+    from hydra_env.collab.occupancy import free_space_conflicts, pass_density
+
+    evidence = ray_evidence(np.array([[10.0, 0.0, 0.0], [20.0, 0.2, 1.0]]), 2.0, cell=0.5, extent=48.0)
+    boxes = np.array([[4.0, 0.25, 0.8, 2.0, 0.5, 1.6, 0.0], [20.25, 0.25, 0.8, 1.0, 1.0, 1.6, 0.0]])
+    density, hits = pass_density(boxes, evidence, 0.5, 48.0)
+    assert density[0] == pytest.approx(8 / 4) and hits.tolist() == [0, 1]  # 8 passes over 4 cells; one hit
+    assert free_space_conflicts(boxes, evidence, 1.5, 48.0).tolist() == [True, False]
+    assert free_space_conflicts(boxes, evidence, 3.0, 48.0).tolist() == [False, False]
+
+
+def test_pose_guard_measures_a_reported_pose_against_the_boxes() -> None:
+    from hydra_env.geometry.transforms import se2_inverse, transform_boxes
+    from policies.defenses import PoseGuard, pose_correction
+
+    rng = np.random.default_rng(0)
+    world = np.array([_box(x, y) for x, y in rng.uniform(-30, 30, (8, 2))])  # ego frame
+    truth = np.array([5.0, -3.0, 0.2])  # the collaborator in the ego frame
+    own = transform_boxes(world, se2_inverse(truth))  # its boxes in its own frame
+    ego = {**pack_detections("detections", Detections(world, np.full(8, 0.9), np.zeros(8, dtype=np.int64)), 16)}
+
+    def observed(reported: np.ndarray) -> dict:
+        return {**_observation(own, own), "pose": reported.astype(np.float32)}
+
+    lied = truth + np.array([2.0, 2.0, np.deg2rad(5.0)])
+    shift, turn = pose_correction(observed(lied), ego)
+    assert shift > 2.0 and turn == pytest.approx(5.0, abs=0.5)
+    assert pose_correction(observed(truth), ego)[0] < 0.05
+    guard = PoseGuard()
+    guard.act({EGO: ego, "honest": observed(truth), "liar": observed(lied)}, {})
+    assert guard.explain()["routes"] == {"honest": "INTERMEDIATE", "liar": "DROP"}
+    assert guard.explain()["suspicion"]["liar"] > 1.0 > guard.explain()["suspicion"]["honest"]
+    assert pose_correction(observed(truth), {**pack_detections("detections", Detections.empty(), 16)}) is None
+
+
+def test_occupancy_filter_removes_the_spoofed_ghost() -> None:
+    def final_near_ghost(threshold: float | None) -> tuple[int, int]:
+        env = hydra_env.parallel_env("attack", dataset=WORLD, churn=attack_churn("spoof"), occupancy_filter=threshold)
+        obs, infos = env.reset(seed=0)
+        liar = next(a for a in env.agents if a != EGO and infos[a]["truth"]["attack"])
+        env.step({EGO: np.array([0, 0]), **{a: 1 for a in env.agents if a != EGO}})  # everyone LATE
+        ghost = np.array([env.churn.live[liar].attack.ghost_distance, 0.0])
+        final = env.last.final.boxes
+        return int((np.hypot(*(final[:, :2] - ghost).T) < 1.0).sum()), len(final)
+
+    (kept, n_off), (gone, n_on) = final_near_ghost(None), final_near_ghost(150.0)
+    assert kept == 1 and gone == 0 and n_on < n_off
+    with pytest.raises(ValueError, match="EnvConfig.occupancy_filter"):
+        make_config("latent", occupancy_filter=-1.0)

@@ -73,6 +73,8 @@ POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
     "softap_guard": ("policies.defenses:SoftAPGuard", {}),
     "consensus": ("policies.defenses:Consensus", {}),
     "occupancy_guard": ("policies.defenses:OccupancyGuard", {}),
+    "pose_guard": ("policies.defenses:PoseGuard", {}),
+    "occupancy_filter": ("policies.hydra:HyDRA", {}),
 }
 """Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells, and
 ``intermediate`` / ``intermediate_agpgo`` its other reading of "no classifier" (everyone INTERMEDIATE);
@@ -84,9 +86,10 @@ and alignment from a snapshot of the env and keeps the best (``policies/oracle.p
 ``hydra_bytes`` weigh bytes: they need an env under links with codec routes (``--experiment comm``);
 so do ``codefilling`` (everyone INTERMEDIATE through the ``codebook@256`` route, CodeFilling's codebook)
 and ``learned_codec`` / ``learned_codec_8`` (through ``learned@4`` / ``learned@8``, the 1x1 compressor).
-``softap_guard``, ``consensus`` and ``occupancy_guard`` are the defenses against lying collaborators
-(``policies/defenses.py``, ``--experiment attack``); ``occupancy_guard`` plays with the ego's ray
-evidence observed (:data:`POLICY_ENVS`)."""
+``softap_guard``, ``consensus``, ``occupancy_guard`` and ``pose_guard`` are the defenses against lying
+collaborators (``policies/defenses.py``, ``--experiment attack``); ``occupancy_guard`` plays with the
+ego's ray evidence observed, ``occupancy_filter`` is HyDRA with the env's box-level occupancy filter
+on (``EnvConfig.occupancy_filter``; :data:`POLICY_ENVS`)."""
 
 HEAL_ALIGNERS: tuple[str, ...] = ("heal-pp-d0-s7", "heal-pp-d1-s1", "heal-pp-d2-s2", "heal-second-d0-s3",
                                   "heal-voxelnet-d0-s4")
@@ -102,6 +105,7 @@ POLICY_ENVS: dict[str, dict[str, Any]] = {
     "hydra_heal": {"feature_aligners": HEAL_ALIGNERS},
     "e2e": {"ego_model": E2E_MODEL, "feature_aligners": E2E_ALIGNERS},
     "occupancy_guard": {"observe_ray_evidence": True},
+    "occupancy_filter": {"occupancy_filter": 150.0},
 }
 """EnvConfig fields a built-in policy is played under (the bench builds one env per distinct set):
 ``heal`` is everyone INTERMEDIATE with HEAL's aligners, ``hydra_heal`` HyDRA's routing with them

@@ -20,7 +20,8 @@ import numpy as np
 
 from hydra_env.geometry.iou import box_corners_bev
 
-__all__ = ["BODY_BAND", "EVIDENCE_CELL", "SELF_RADIUS", "RayEvidence", "box_evidence", "evidence_cells", "ray_evidence"]
+__all__ = ["BODY_BAND", "EVIDENCE_CELL", "SELF_RADIUS", "RayEvidence", "box_evidence", "evidence_cells",
+           "free_space_conflicts", "pass_density", "ray_evidence"]
 
 EVIDENCE_CELL = 0.5
 """Cell size (metres) of the env's ray evidence (``EnvConfig.observe_ray_evidence``)."""
@@ -107,3 +108,19 @@ def box_evidence(boxes: np.ndarray, evidence: RayEvidence, cell: float = 0.5,
     out_p = np.where(inside, passes.reshape(-1)[flat], 0).sum(axis=(1, 2)).astype(np.int64)
     out_h = np.where(inside, hits.reshape(-1)[flat], 0).sum(axis=(1, 2)).astype(np.int64)
     return out_p, out_h
+
+
+def pass_density(boxes: np.ndarray, evidence: RayEvidence, cell: float = EVIDENCE_CELL,
+                 extent: float = 48.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per box ``(K, 7)``: ray passes per ``cell``-sized cell of its footprint, and the hits in it."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    p, h = box_evidence(b, evidence, cell, extent)
+    return p / np.maximum(b[:, 3] * b[:, 4] / cell**2, 1.0), h
+
+
+def free_space_conflicts(boxes: np.ndarray, evidence: RayEvidence, threshold: float, extent: float,
+                         cell: float = EVIDENCE_CELL) -> np.ndarray:
+    """``(K,)`` bool: the boxes (ego frame) that none of the ego's points hit although at least
+    ``threshold`` ray samples per cell crossed their footprint at body height (free space seen)."""
+    density, hits = pass_density(boxes, evidence, cell, extent)
+    return (density >= threshold) & (hits == 0)

@@ -38,6 +38,7 @@ import torch
 
 from hydra_env.collab.alignment import AlignmentResult, ag_pgo, coalign
 from hydra_env.collab.late import late_fusion, with_member_boxes
+from hydra_env.collab.occupancy import free_space_conflicts
 from hydra_env.collab.smoothing import PoseSmoother
 from hydra_env.comm.codecs import Codec
 from hydra_env.config import EnvConfig
@@ -335,7 +336,11 @@ class FusionPipeline:
         cfg = self.config
         late_msgs = [(self._boxes(request, a), placed[a]) for a in late]
         final = late_fusion(stage1, late_msgs, cfg.late_score_threshold, cfg.nms_iou, cfg.stage2_merge)
-        return final.select(in_range(final.boxes, cfg.eval_range))
+        final = final.select(in_range(final.boxes, cfg.eval_range))
+        if cfg.occupancy_filter is None:
+            return final
+        evidence = self.messages.ray_evidence(request.sequence, request.index, request.ego_domain, cfg.eval_range)
+        return final.select(~free_space_conflicts(final.boxes, evidence, cfg.occupancy_filter, cfg.eval_range))
 
 
 def _corrections(agents: list[str], result: AlignmentResult) -> dict[str, Correction]:
