@@ -87,18 +87,23 @@ class TrainRouterArgs:
     comm_cost: float = 0.0  # lambda: reward = AP - comm_cost x Mbit received (needs a link)
     vector: str = "hydra"  # "hydra": hydra_env's CentralRouterVectorEnv under SB3 (policies/sb3_vector.py); "sb3": SB3's own SubprocVecEnv / DummyVecEnv (the same transitions, tested)
     message_store: str = ""  # a message store of the training world (hydra-env cache build; "": none, computed)
-    features: str = "basic"  # the router's slot columns: "basic" (today's) or "relative" (+ view overlap, boxes the ego lacks, matched-centre offset; RouterObservation)
+    features: str = "basic"  # the router's slot columns: "basic" (today's), "relative" (+ view overlap, boxes the ego lacks, matched-centre offset) or "guard" (+ free-space score and AG-PGO pose correction; the env observes ray evidence); RouterObservation
+    attacks: tuple[str, ...] = ()  # attack kinds in the arrival mix (hydra_env.config.with_attackers; bare flag: none, every agent honest)
+    attack_share: float = 0.25  # share of arrivals that lie, with attacks
+    attack_map: bool = True  # spoof / remove also attack the map by PGD (Attack.feature_attack); off: box-only lies, far cheaper to train on
     device: str = "cpu"  # where the envs' models run (EnvConfig.device: cpu, cuda, cuda:N; PPO's small MLP stays on the CPU)
     save_every: int = 2048  # env steps between checkpoint + resume-file writes (0: only at the end)
     resume: bool = False  # continue from <log>/resume.zip (written every save_every steps)
 
 
 def _env_config(args: TrainRouterArgs, noise: float, preset: str | None = None) -> Any:
-    from hydra_env.config import ChurnConfig, make_config
+    from hydra_env.config import Attack, ChurnConfig, make_config, with_attackers
     from hydra_env.data import DatasetConfig
 
     preset = args.preset if preset is None else preset
     store = {"message_store": args.message_store} if args.message_store else {}
+    if args.features == "guard":
+        store["observe_ray_evidence"] = True
     cfg = make_config(preset, noise, cache_mb=args.cache_mb, device=args.device, **store,
                       dataset=DatasetConfig(seed=args.data_seed, num_sequences=args.num_sequences,
                                             num_frames=args.num_frames, domains=("d0", "d1", "d2")),
@@ -113,6 +118,9 @@ def _env_config(args: TrainRouterArgs, noise: float, preset: str | None = None) 
                                                          mean_lifetime=churn.mean_lifetime,
                                                          leave_out_of_range=churn.leave_out_of_range,
                                                          pose_noise=churn.pose_noise))
+    if args.attacks:
+        attacks = tuple(Attack(k, feature_attack=args.attack_map) for k in args.attacks)
+        cfg = dataclasses.replace(cfg, churn=with_attackers(cfg.churn, attacks, args.attack_share))
     return cfg
 
 

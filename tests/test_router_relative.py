@@ -124,7 +124,7 @@ def test_the_relative_view_extends_the_basic_one() -> None:
     assert not b["slots"][1].any()
     for key in ("present", "ego", "action_mask"):
         np.testing.assert_array_equal(a[key], b[key])
-    with pytest.raises(ValueError, match="features must be one of \\['basic', 'relative'\\]; got 'ego'"):
+    with pytest.raises(ValueError, match="features must be one of \\['basic', 'guard', 'relative'\\]; got 'ego'"):
         RouterObservation(slots=2, max_boxes=10, comm_range=100.0, features="ego")
 
 

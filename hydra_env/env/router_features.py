@@ -21,6 +21,11 @@ the share and mean score of its boxes the ego lacks (what it adds, or its false 
 systematic offset and spread of the matched centres: under pose noise, the offset is an estimate of
 this frame's pose error (AG-PGO corrects a LATE agent's pose; an INTERMEDIATE map keeps it). Still
 observation only: reported poses and boxes, no truth. The default view (``"basic"``) is today's.
+
+The ``"guard"`` view (:data:`GUARD_FEATURES`, issue 31) adds, after the relative columns, the
+evidence the defenses read that a collaborator lies (:mod:`hydra_env.env.suspicion`): the ego's
+free-space score of its boxes (needs ``EnvConfig.observe_ray_evidence``) and how far AG-PGO without
+the prior moves its reported pose.
 """
 
 from __future__ import annotations
@@ -34,13 +39,15 @@ from gymnasium import spaces
 from scipy.optimize import linear_sum_assignment
 
 from hydra_env.env.slots import SlotState
+from hydra_env.env.suspicion import free_space_score, pose_correction
 from hydra_env.env.types import Alignment, Route
 from hydra_env.geometry.iou import bev_iou
 from hydra_env.geometry.transforms import transform_boxes
 from hydra_env.perception.types import ARCHITECTURES
 
-__all__ = ["AGE_SCALE", "EGO_FEATURES", "FEATURE_SETS", "KBIT_DECADES", "MATCH_IOU", "OFFSET_SCALE_M", "OFFSET_MIN_SCORE",
-           "RELATIVE_FEATURES", "RELATIVE_GATE_M", "SLOT_FEATURES", "RouterObservation", "ego_features", "relative_features",
+__all__ = ["AGE_SCALE", "EGO_FEATURES", "FEATURE_SETS", "FREE_SPACE_SCALE", "GUARD_FEATURES", "KBIT_DECADES", "MATCH_IOU", "OFFSET_SCALE_M", "OFFSET_MIN_SCORE",
+           "POSE_SHIFT_SCALE_M", "POSE_TURN_SCALE_DEG", "RELATIVE_FEATURES", "RELATIVE_GATE_M", "SLOT_FEATURES",
+           "RouterObservation", "ego_features", "guard_features", "relative_features",
            "route_size_features", "slot_features"]
 
 SLOT_FEATURES: tuple[str, ...] = (
@@ -55,8 +62,23 @@ RELATIVE_FEATURES: tuple[str, ...] = (
 )
 """Names of the opt-in ego-relative columns (:func:`relative_features`), after :data:`SLOT_FEATURES`."""
 
-FEATURE_SETS: dict[str, tuple[str, ...]] = {"basic": SLOT_FEATURES, "relative": (*SLOT_FEATURES, *RELATIVE_FEATURES)}
+GUARD_FEATURES: tuple[str, ...] = ("free_space", "pose_shift", "pose_turn")
+"""Names of the opt-in lie-evidence columns (:func:`guard_features`), after :data:`RELATIVE_FEATURES`."""
+
+FEATURE_SETS: dict[str, tuple[str, ...]] = {"basic": SLOT_FEATURES, "relative": (*SLOT_FEATURES, *RELATIVE_FEATURES),
+                                            "guard": (*SLOT_FEATURES, *RELATIVE_FEATURES, *GUARD_FEATURES)}
 """The per-slot column sets a :class:`RouterObservation` can build, by name (``"basic"``: today's)."""
+
+FREE_SPACE_SCALE = 300.0
+"""Ray passes per 0.5 m cell that map ``free_space`` to 1: honest boxes scored <= 83 on held-out world
+9101, spoofed ghosts 224-343 (``docs/attacks.md``)."""
+
+POSE_SHIFT_SCALE_M = 3.0
+"""Metres of AG-PGO correction that map ``pose_shift`` to 1 (honest: <= 1.03 m at sigma 0.4; the
+issue-31 pose liar: 2.6-3.5 m)."""
+
+POSE_TURN_SCALE_DEG = 6.0
+"""Degrees of AG-PGO correction that map ``pose_turn`` to 1 (honest: <= 1.2; the pose liar: 3.7-5.6)."""
 
 EGO_FEATURES: tuple[str, ...] = ("ego_count", "present_fraction")
 """Names of the ego feature entries."""
@@ -154,6 +176,17 @@ def relative_features(obs: Mapping[str, Any], ego_obs: Mapping[str, Any]) -> np.
     return np.clip(f, 0.0, 1.0).astype(np.float32)
 
 
+def guard_features(obs: Mapping[str, Any], ego_obs: Mapping[str, Any]) -> np.ndarray:
+    """The :data:`GUARD_FEATURES` vector (float32, each in [0, 1]) of one live collaborator: its
+    :func:`~hydra_env.env.suspicion.free_space_score` over :data:`FREE_SPACE_SCALE` and its AG-PGO
+    :func:`~hydra_env.env.suspicion.pose_correction` over :data:`POSE_SHIFT_SCALE_M` /
+    :data:`POSE_TURN_SCALE_DEG` (0 and 0 when too few boxes match to align)."""
+    correction = pose_correction(obs, ego_obs) or (0.0, 0.0)
+    f = np.array([free_space_score(obs, ego_obs) / FREE_SPACE_SCALE, correction[0] / POSE_SHIFT_SCALE_M,
+                  correction[1] / POSE_TURN_SCALE_DEG])
+    return np.clip(f, 0.0, 1.0).astype(np.float32)
+
+
 def route_size_features(route_bytes: Any) -> np.ndarray:
     """Each route's message size as ``log10(1 + kbit) / KBIT_DECADES`` in [0, 1] (float32): sizes span
     four decades, so a log scale keeps a box message and a sparse map apart."""
@@ -178,7 +211,8 @@ class RouterObservation:
     bits per slot (only DROP for an empty slot; else the collaborator's own mask), then the three
     alignment choices. With ``route_bytes``, ``route_kbit`` ``(slots, routes)``: each slot's route
     sizes (:func:`route_size_features`; zeros for an empty slot). ``features`` names the slot
-    columns (:data:`FEATURE_SETS`): ``"basic"`` today's, ``"relative"`` with the ego-relative ones.
+    columns (:data:`FEATURE_SETS`): ``"basic"`` today's, ``"relative"`` with the ego-relative ones,
+    ``"guard"`` with those and the lie evidence (an env with ``observe_ray_evidence``).
     """
 
     slots: int
@@ -196,6 +230,9 @@ class RouterObservation:
     def for_env(cls, env: Any, slots: int, features: str = "basic") -> RouterObservation:
         """Constants from a :class:`~hydra_env.env.parallel_env.HydraParallelEnv`'s config and spaces."""
         routes = len(Route) + len(env.config.feature_codecs)
+        if features == "guard" and not env.config.observe_ray_evidence:
+            raise ValueError("RouterObservation: features='guard' reads the ego's ray evidence; build the env with "
+                             "EnvConfig(observe_ray_evidence=True)")
         return cls(slots, env.config.max_boxes, float(env.config.comm_range), routes, bool(env.config.observe_route_bytes),
                    features)
 
@@ -224,7 +261,9 @@ class RouterObservation:
               state: SlotState) -> dict[str, np.ndarray]:
         """The observation of one frame: ``collaborators`` maps live ids to their observations."""
         table = np.zeros((self.slots, len(self.slot_columns)), dtype=np.float32)
-        relative = self.features == "relative"
+        relative = self.features in ("relative", "guard")
+        guard = self.features == "guard"
+        n_rel = len(SLOT_FEATURES) + len(RELATIVE_FEATURES)
         present = np.zeros(self.slots, dtype=np.int8)
         mask = np.ones(self._mask_size(), dtype=np.int8)
         sizes = np.zeros((self.slots, self.routes), dtype=np.float32)
@@ -237,7 +276,9 @@ class RouterObservation:
             table[i, :len(SLOT_FEATURES)] = slot_features(obs, fresh=state.fresh[i], age=state.age[i],
                                                           max_boxes=self.max_boxes, comm_range=self.comm_range)
             if relative:
-                table[i, len(SLOT_FEATURES):] = relative_features(obs, ego_obs)
+                table[i, len(SLOT_FEATURES):n_rel] = relative_features(obs, ego_obs)
+            if guard:
+                table[i, n_rel:] = guard_features(obs, ego_obs)
             present[i] = 1
             if "action_mask" in obs:  # the env's own route mask (a receive budget masks routes)
                 mask[routes * i:routes * (i + 1)] = self._slot_mask(obs["action_mask"])

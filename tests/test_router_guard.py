@@ -1,0 +1,144 @@
+"""The router's lie-evidence view and training with attackers (issue 31, item 2): the ``"guard"``
+columns by hand, the view and its env check, ``with_attackers``' shares, the training flags."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hydra_env.collab.occupancy import ray_evidence
+from hydra_env.config import Attack, make_config, with_attackers
+from hydra_env.core.detections import Detections
+from hydra_env.data import DatasetConfig
+from hydra_env.env.central import CentralRouterEnv
+from hydra_env.env.router_features import (
+    FEATURE_SETS,
+    FREE_SPACE_SCALE,
+    GUARD_FEATURES,
+    POSE_SHIFT_SCALE_M,
+    POSE_TURN_SCALE_DEG,
+    RELATIVE_FEATURES,
+    SLOT_FEATURES,
+    RouterObservation,
+    guard_features,
+    relative_features,
+)
+from hydra_env.env.slots import SlotAssigner
+from hydra_env.env.spaces import pack_detections
+from hydra_env.env.suspicion import pose_correction
+from hydra_env.geometry.transforms import se2_inverse, transform_boxes
+from policies.train_router import _env_config, parse_args
+
+TINY = DatasetConfig(seed=9102, num_sequences=1, num_frames=3, domains=("d0", "d1", "d2"))
+
+
+def _dets(boxes: np.ndarray) -> Detections:
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    return Detections(b, np.full(len(b), 0.9), np.zeros(len(b), dtype=np.int64))
+
+
+def _collab(own: np.ndarray, pose: np.ndarray) -> dict:
+    return {**pack_detections("detections", _dets(own), 16), **pack_detections("local_detections", _dets(own), 16),
+            "pose": np.asarray(pose, dtype=np.float32), "architecture": 0, "action_mask": np.ones(3, dtype=np.int8)}
+
+
+def _ego(boxes: np.ndarray, evidence: tuple[np.ndarray, np.ndarray]) -> dict:
+    return {**pack_detections("detections", _dets(boxes), 16), "ray_passes": evidence[0], "ray_hits": evidence[1]}
+
+
+def test_guard_features_by_hand() -> None:
+    # The ego's one ray (sensor 2 m up, ground point 10 m ahead) crosses body height over x in [3, 8.5]:
+    # 8 samples in the 4 cells of a 2 m x 0.5 m box at (4, 0.25), density 2 per cell, nothing hit
+    # (test_defenses works the ray through). A collaborator at the ego's origin claims that box.
+    evidence = ray_evidence(np.array([[10.0, 0.0, 0.0]]), 2.0, cell=0.5, extent=48.0)
+    claimed = np.array([[4.0, 0.25, 0.8, 2.0, 0.5, 1.6, 0.0]])
+    f = dict(zip(GUARD_FEATURES, guard_features(_collab(claimed, np.zeros(3)), _ego(claimed[:0], evidence))))
+    assert f["free_space"] == pytest.approx(2.0 / FREE_SPACE_SCALE)
+    assert f["pose_shift"] == 0.0 and f["pose_turn"] == 0.0  # nothing of the ego's to align to
+    # A pose liar: eight boxes both see, reported 2 m, 2 m and 5 degrees off.
+    rng = np.random.default_rng(0)
+    world = np.array([[x, y, 0.8, 4.0, 2.0, 1.6, 0.0] for x, y in rng.uniform(-30, 30, (8, 2))])
+    truth = np.array([5.0, -3.0, 0.2])
+    own = transform_boxes(world, se2_inverse(truth))
+    lied = truth + np.array([2.0, 2.0, np.deg2rad(5.0)])
+    ego = _ego(world, (np.zeros((192, 192), np.int32), np.zeros((192, 192), np.int32)))
+    shift, turn = pose_correction(_collab(own, lied), ego)
+    f = dict(zip(GUARD_FEATURES, guard_features(_collab(own, lied), ego)))
+    assert f["free_space"] == 0.0  # no ray passed anywhere
+    assert f["pose_shift"] == pytest.approx(min(shift / POSE_SHIFT_SCALE_M, 1.0), abs=1e-6)
+    assert f["pose_turn"] == pytest.approx(turn / POSE_TURN_SCALE_DEG, abs=1e-6) and f["pose_turn"] > 0.7
+    honest = dict(zip(GUARD_FEATURES, guard_features(_collab(own, truth), ego)))
+    assert honest["pose_shift"] < 0.02 and honest["pose_turn"] < 0.02
+
+
+def test_the_guard_view_extends_the_relative_one_and_needs_ray_evidence() -> None:
+    relative = RouterObservation(slots=2, max_boxes=16, comm_range=100.0, features="relative")
+    guard = RouterObservation(slots=2, max_boxes=16, comm_range=100.0, features="guard")
+    assert guard.slot_columns == (*SLOT_FEATURES, *RELATIVE_FEATURES, *GUARD_FEATURES) == FEATURE_SETS["guard"]
+    evidence = ray_evidence(np.array([[10.0, 0.0, 0.0]]), 2.0, cell=0.5, extent=48.0)
+    claimed = np.array([[4.0, 0.25, 0.8, 2.0, 0.5, 1.6, 0.0], [20.0, 3.0, 0.8, 4.0, 2.0, 1.6, 0.0]])
+    ego = _ego(claimed[1:], evidence)
+    collab = {"cav_000": _collab(claimed, np.zeros(3))}
+    a = relative.build(ego, collab, SlotAssigner(2).update(["cav_000"]))
+    b = guard.build(ego, collab, SlotAssigner(2).update(["cav_000"]))
+    assert guard.space().contains(b)
+    n = len(SLOT_FEATURES) + len(RELATIVE_FEATURES)
+    np.testing.assert_array_equal(b["slots"][:, :n], a["slots"])
+    np.testing.assert_array_equal(b["slots"][0, n:], guard_features(collab["cav_000"], ego))
+    np.testing.assert_array_equal(b["slots"][0, len(SLOT_FEATURES):n], relative_features(collab["cav_000"], ego))
+    assert b["slots"][0, n] > 0 and not b["slots"][1].any()
+    with pytest.raises(ValueError, match="features='guard' reads the ego's ray evidence"):
+        CentralRouterEnv(preset="latent", slots=3, features="guard", dataset=TINY)
+
+
+def test_central_router_env_with_the_guard_view_sees_the_pose_liar() -> None:
+    env = CentralRouterEnv(preset="attack", slots=3, features="guard", dataset=TINY, observe_ray_evidence=True,
+                           attack="pose")
+    o, info = env.reset(seed=1)
+    shift = len(SLOT_FEATURES) + len(RELATIVE_FEATURES) + GUARD_FEATURES.index("pose_shift")
+    seen = []
+    for _ in range(2):
+        assert env.observation_space.contains(o)
+        seen.append(o["slots"][:, shift].copy())
+        o, _, _, _, info = env.step(np.array([1, 1, 1, 2]))
+    liar = [i for i, a in enumerate(env.parallel.state_slots.occupants) if a is not None
+            and env.base.churn.live[a].attack is not None]
+    assert len(liar) == 1
+    honest = [i for i in range(3) if i != liar[0]]
+    for frame in seen:  # the liar's 2.8 m / 5 degree lie stands out of the honest agents' corrections
+        assert frame[liar[0]] > 0.7 > 0.4 > frame[honest].max()
+
+
+def test_with_attackers_puts_the_share_of_liars_into_the_mix() -> None:
+    churn = make_config("churn").churn
+    mixed = with_attackers(churn, ("spoof", Attack("pose", pose_offset=(1.0, 0.0, 0.0))), 0.25)
+    liars = [s for s in mixed.mix if s.attack is not None]
+    assert mixed.mix[:len(churn.mix)] == churn.mix and len(liars) == 2 * len(churn.mix)
+    total = sum(s.weight for s in mixed.mix)
+    assert sum(s.weight for s in liars) / total == pytest.approx(0.25)
+    spoof = [s for s in liars if s.attack.kind == "spoof"]
+    assert sum(s.weight for s in spoof) / total == pytest.approx(0.125)
+    assert {s.model for s in spoof} == {s.model for s in churn.mix}
+    assert all(s.attack is None for s in mixed.initial)
+    for bad, match in (((), "attacks"), (("lie",), "attacks"), (("spoof",), "share")):
+        with pytest.raises(ValueError, match=match):
+            with_attackers(churn, bad, 1.0 if match == "share" else 0.2)
+    with pytest.raises(ValueError, match="non-empty mix"):
+        with_attackers(make_config("latent").churn, ("spoof",), 0.2)
+
+
+def test_train_router_takes_attacks_into_the_training_mix() -> None:
+    args = parse_args(["--features", "guard", "--attacks", "spoof", "pose", "--attack-share", "0.3", "--no-attack-map"])
+    assert args.attacks == ("spoof", "pose") and args.attack_share == 0.3 and not args.attack_map
+    cfg = _env_config(args, 0.4)
+    assert cfg.observe_ray_evidence
+    liars = [s for s in cfg.churn.mix if s.attack is not None]
+    assert {s.attack.kind for s in liars} == {"spoof", "pose"} and not any(s.attack.feature_attack for s in liars)
+    assert "pp-d2-s2" not in {s.model for s in cfg.churn.mix}  # the held-out kind stays out, liar or not
+    plain = _env_config(parse_args([]), 0.4)
+    assert not plain.observe_ray_evidence and all(s.attack is None for s in plain.churn.mix)
+    assert dataclasses.replace(cfg, churn=plain.churn, observe_ray_evidence=False) == plain
+    with pytest.raises(ValueError, match="kind"):
+        _env_config(parse_args(["--attacks", "lie"]), 0.0)
