@@ -91,7 +91,7 @@ def test_bench_data_on_an_exported_copy_gives_the_generated_worlds_tables(tmp_pa
     """The fusion experiment (ego + k H_P, every agent on the d0 sensor) played on an OPV2V export of
     bench world 4242 gives byte-identical AP tables to the same experiment on the generated world."""
     assert main(["export", "--quiet", "--seed", "4242", "--sequences", "2", "--frames", "3", "--format", "opv2v",
-                 "--out", str(tmp_path / "w")]) == 0
+                 "--max-cav", "0", "--out", str(tmp_path / "w")]) == 0
     common = ["bench", "--experiment", "fusion", "--noise", "0", "--frames", "3", "--workers", "1", "--bootstrap",
               "50", "--quiet"]
     assert main([*common, "--seeds", "2", "--worlds", "1", "--out", str(tmp_path / "gen")]) == 0

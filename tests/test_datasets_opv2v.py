@@ -33,12 +33,12 @@ def synthetic() -> SyntheticDataset:
 
 @pytest.fixture(scope="module")
 def exported(synthetic: SyntheticDataset, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_opv2v(synthetic, tmp_path_factory.mktemp("opv2v") / "data", progress=False)
+    return export_opv2v(synthetic, tmp_path_factory.mktemp("opv2v") / "data", progress=False, max_cav=None)
 
 
 @pytest.fixture(scope="module")
 def without_hits(synthetic: SyntheticDataset, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_opv2v(synthetic, tmp_path_factory.mktemp("opv2v_nohit") / "data", progress=False, hit_ids=False,
+    return export_opv2v(synthetic, tmp_path_factory.mktemp("opv2v_nohit") / "data", progress=False, hit_ids=False, max_cav=None,
                         encoding="binary_compressed")
 
 
@@ -53,12 +53,12 @@ def test_round_trip_boxes_poses_points(synthetic: SyntheticDataset, exported: Pa
         for t in range(3):
             a, b = synthetic.frame(s, t), read.frame(s, t)
             assert a.timestamp == b.timestamp
-            # poses: SE(2) to 1e-9, heights exact, types and order kept (roadside units get negative ids)
+            # poses: SE(2) to 1e-9, heights exact, types, order and world ids kept (the export's world_ids)
             assert np.abs(a.agent_poses[:, :2] - b.agent_poses[:, :2]).max() <= 1e-9
             assert _yaw_diff(a.agent_poses[:, 2], b.agent_poses[:, 2]).max() <= 1e-9
             np.testing.assert_array_equal(a.agent_sensor_heights, b.agent_sensor_heights)
             np.testing.assert_array_equal(a.agent_types, b.agent_types)
-            np.testing.assert_array_equal(np.where(a.agent_types == "rsu", -a.agent_ids, a.agent_ids), b.agent_ids)
+            np.testing.assert_array_equal(a.agent_ids, b.agent_ids)
             # objects: exactly those some agent's scan hits, boxes to 1e-6 m, labels equal
             hit = np.zeros(a.num_objects, dtype=bool)
             for k in range(a.num_agents):
@@ -143,8 +143,8 @@ def test_variable_length_sequences(synthetic: SyntheticDataset, tmp_path: Path):
     seq = root / "test" / "seq_0001"
     for agent in seq.iterdir():
         if agent.is_dir():
-            (agent / "000002.yaml").unlink()
-            (agent / "000002.pcd").unlink()
+            (agent / "000004.yaml").unlink()  # frame 2: OPV2V numbers every second 20 Hz tick
+            (agent / "000004.pcd").unlink()
     read = OPV2VDataset(root, domains=("d0",))
     assert (read.num_frames, read.sequence_length(0), read.sequence_length(1), len(read)) == (2, 3, 2, 5)
     assert [f.index for f in read.sequence(0)] == [0, 1, 2]
@@ -207,9 +207,14 @@ def _edit_yaml(path: Path, edit) -> None:
     path.write_text(yaml.safe_dump(record))
 
 
+def _file(root: Path, sequence: int, agent: int, frame: int, suffix: str = ".yaml") -> Path:
+    """The file of agent index ``agent`` (the generator's order) at ``frame``, as the export named it."""
+    return OPV2VDataset(root, domains=("d0",)).frame_file(sequence, frame, agent, suffix)
+
+
 def test_error_yaml_without_lidar_pose(exported: Path, tmp_path: Path):
     root = _copy(exported, tmp_path)
-    path = root / "test" / "seq_0000" / "6" / "000001.yaml"
+    path = _file(root, 0, 1, 1)
     _edit_yaml(path, lambda r: r.pop("lidar_pose"))
     read = OPV2VDataset(root, domains=("d0",))
     read.frame(0, 0)  # other frames are fine
@@ -220,17 +225,17 @@ def test_error_yaml_without_lidar_pose(exported: Path, tmp_path: Path):
 
 def test_error_malformed_fields_name_field_and_value(exported: Path, tmp_path: Path):
     root = _copy(exported, tmp_path)
-    path = root / "test" / "seq_0000" / "6" / "000000.yaml"
+    path = _file(root, 0, 1, 0)
     _edit_yaml(path, lambda r: r.__setitem__("lidar_pose", ["nope", 0, 0, 0, 0, 0]))
     with pytest.raises(DatasetFormatError, match=r"field 'lidar_pose' must be 6 numbers \(got \['nope'") as e:
         OPV2VDataset(root, domains=("d0",)).frame(0, 0)
     assert str(path) in str(e.value)
-    path2 = root / "test" / "seq_0000" / "9" / "000001.yaml"
+    path2 = _file(root, 0, 2, 1)
     _edit_yaml(path2, lambda r: next(iter(r["vehicles"].values())).__setitem__("obj_type", "Zeppelin"))
     with pytest.raises(DatasetFormatError, match=r"field 'vehicles\[0\]\.obj_type' is not a known object type .*\(got 'Zeppelin'\)") as e:
         OPV2VDataset(root, domains=("d0",)).frame(0, 1)
     assert str(path2) in str(e.value)
-    path3 = root / "test" / "seq_0001" / "3" / "000000.yaml"
+    path3 = _file(root, 1, 0, 0)
     path3.write_text("lidar_pose: [0, 0\nvehicles: {")
     with pytest.raises(DatasetFormatError, match="not a readable yaml file") as e:
         OPV2VDataset(root, domains=("d0",)).frame(1, 0)
@@ -251,7 +256,7 @@ def test_yaml_float_resolver_reads_exponents(tmp_path: Path):
 
 def test_error_unreadable_pcd(exported: Path, tmp_path: Path):
     root = _copy(exported, tmp_path)
-    path = root / "test" / "seq_0000" / "9" / "000002.pcd"
+    path = _file(root, 0, 2, 2, ".pcd")
     path.write_bytes(path.read_bytes()[:400])  # truncated
     with pytest.raises(DatasetFormatError, match="not a readable .pcd file") as e:
         OPV2VDataset(root, domains=("d0",)).frame(0, 2)
@@ -264,9 +269,9 @@ def test_error_unreadable_pcd(exported: Path, tmp_path: Path):
 
 def test_error_mismatched_frame_lists(exported: Path, tmp_path: Path):
     root = _copy(exported, tmp_path)
-    gone = root / "test" / "seq_0001" / "22" / "000001.yaml"
+    gone, cloud = _file(root, 1, 1, 1), _file(root, 1, 1, 1, ".pcd")
     gone.unlink()
-    (root / "test" / "seq_0001" / "22" / "000001.pcd").unlink()
+    cloud.unlink()
     with pytest.raises(DatasetFormatError, match="different frame lists") as e:
         OPV2VDataset(root)
     assert str(gone) in str(e.value)

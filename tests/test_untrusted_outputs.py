@@ -138,7 +138,8 @@ def test_a_valid_export_lists_its_files_and_is_replaced(tmp_path: Path, fmt: str
         warnings.simplefilter("error")
         assert main([*args, "--frames", "2", "--overwrite"]) == 0  # fewer frames: no stale file left
     assert _listed(root) == _tree(root)
-    assert not any("000002" in p for p in _tree(root))
+    last = "000004" if fmt == "opv2v" else "000002"  # the third frame's files (OPV2V numbers 20 Hz ticks)
+    assert not any(last in p for p in _tree(root))
     assert sorted(p.name for p in tmp_path.iterdir()) == [".e.lock", "e"]
 
 

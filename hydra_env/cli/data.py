@@ -54,6 +54,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         config = replace(config, scenario=replace(config.scenario, layout_kind="intersection", num_rsus=(1, 2)))
     else:
         options["split"] = args.split
+        options["max_cav"] = args.max_cav or None
     out = export_dataset(SyntheticDataset(config), args.out, args.format, **options)
     where = f"{out}/{args.split}" if args.format == "opv2v" else str(out)
     print(f"exported {config.num_sequences} x {config.num_frames} frames ({args.domain}) in the {args.format} layout -> {where}")
@@ -121,6 +122,9 @@ def add_export(sub: argparse._SubParsersAction) -> None:
     export.add_argument("--domain", type=lambda t: _domains(t)[0], default="d0", help="sensor domain of the scans")
     export.add_argument("--no-hit-ids", action="store_true",
                         help="leave out the hit_id point field (the reader then counts points inside boxes)")
+    export.add_argument("--max-cav", type=_non_negative_int, default=5,
+                        help="opv2v: agents per scenario at most, chosen so that OpenCOOD / HEAL (max_cav: 5) read "
+                             "the same ego and agents, the roadside unit kept (0: every agent)")
     export.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
     export.add_argument("--quiet", action="store_true", help="no progress bar")
     export.set_defaults(func=_cmd_export)

@@ -63,8 +63,8 @@ EXPORT_FORMATS: tuple[str, ...] = ("opv2v", "dair")
 def export_dataset(source: FrameSource, out_dir: str | os.PathLike[str], format: str, **options: Any) -> os.PathLike[str]:
     """Write ``source`` in ``format`` (one of :data:`EXPORT_FORMATS`) to ``out_dir``, all or nothing;
     ``options`` go to :func:`export_opv2v` (``split``, ``domain``, ``sequences``, ``overwrite``,
-    ``progress``, ``hit_ids``, ``encoding``) or :func:`export_dair` (the same but ``split``). A DAIR
-    export needs a roadside unit in every sequence: generate junctions, e.g.
+    ``progress``, ``hit_ids``, ``encoding``, ``max_cav``) or :func:`export_dair` (the same but
+    ``split`` and ``max_cav``). A DAIR export needs a roadside unit in every sequence: generate junctions, e.g.
     ``DatasetConfig(scenario=ScenarioConfig(layout_kind="intersection", num_rsus=(1, 2)))``."""
     fmt = format.lower() if isinstance(format, str) else format
     if fmt == "opv2v":

@@ -14,13 +14,17 @@ folder is never replaced.
 
 What goes where (``docs/datasets.md``):
 
-* OPV2V: ``<split>/seq_<k>/<agent id>/<frame:06d>.yaml|.pcd``; roadside units get negative ids;
+* OPV2V: ``<split>/seq_<k>/<folder id>/<tick:06d>.yaml|.pcd``, the tick ``2 t`` of frame ``t`` (OPV2V
+  numbers CARLA's 20 Hz ticks and keeps every second one); the agents and folder ids are chosen so
+  that OpenCOOD and HEAL read our ego and agents (:class:`OPV2VAgents`: at most ``max_cav``, default
+  5 as their configs read; the ego the string-smallest folder; one roadside unit, negative);
   ``lidar_pose = [x, y, sensor height, 0, yaw deg, 0]`` (the synthetic ground is z = 0);
   ``true_ego_pos`` / ``predicted_ego_pos`` the pose on the ground; ``vehicles`` the objects the
-  agent's scan hits (>= 1 return), ``location`` the box centre, ``center`` 0, ``extent`` half
-  sizes, ``angle [0, yaw deg, 0]``, ``speed`` (km/h) and ``obj_type``; the pcd holds ``x y z rgb
-  intensity`` and, with ``hit_ids=True``, ``hit_id``; ``data_protocol.yaml`` records the agent order,
-  types and the frame period under ``hydra_env``.
+  agent's scan hits (>= 1 return; an agent under its folder id), ``location`` the box centre,
+  ``center`` 0, ``extent`` half sizes, ``angle [0, yaw deg, 0]``, ``speed`` (km/h) and
+  ``obj_type``; the pcd holds ``x y z rgb intensity`` (rgb ``TYPE U``, as Open3D 0.20 writes it)
+  and, with ``hit_ids=True``, ``hit_id``; ``data_protocol.yaml`` records the agent order, types,
+  world ids and the tick period under ``hydra_env``.
 * DAIR-V2X-C: per sequence the ego as vehicle side and its first roadside unit as infrastructure
   side (:func:`~hydra_env.data.formats.views.dair_pairs`); calib JSONs (vehicle: identity
   ``lidar_to_novatel`` and the pose as ``novatel_to_world``; infrastructure:
@@ -38,6 +42,7 @@ import re
 import shutil
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +53,7 @@ from hydra_env.core.manifest import NotOursError, OwnFiles, list_own_files, own_
 from hydra_env.data.formats.classes import EXPORT_TYPES
 from hydra_env.data.formats.errors import DatasetFormatError
 from hydra_env.data.formats.geometry import boxes_to_corners, rot_z
-from hydra_env.data.formats.opv2v import EXTENSION_KEY, PROTOCOL_FILE
+from hydra_env.data.formats.opv2v import EXTENSION_KEY, OPV2V_TICKS_PER_FRAME, PROTOCOL_FILE
 from hydra_env.data.formats.pcd import encode_pcd
 from hydra_env.data.formats.views import dair_pairs
 from hydra_env.data.formats.yaml_io import dump_json, dump_yaml
@@ -58,8 +63,8 @@ from hydra_env.data.storage.atomic import (TMP_TAG, Claim, claim_own, fsync_dir,
 from hydra_env.data.storage.writer import swap_in
 from hydra_env.geometry.transforms import se2_inverse, transform_boxes
 
-__all__ = ["EXPORT_MARKER", "EXPORT_MARKER_MAX_BYTES", "DAIR_TIMESTAMP_BASE_US", "export_dair", "export_opv2v",
-           "export_own_files"]
+__all__ = ["EXPORT_MARKER", "EXPORT_MARKER_MAX_BYTES", "DAIR_TIMESTAMP_BASE_US", "MAX_CAV", "OPV2VAgents", "export_dair",
+           "export_opv2v", "export_own_files", "opv2v_agents"]
 
 EXPORT_MARKER = "hydra_export.json"
 """File at the root of every export: what was written, from what, and (``files``) every file of the
@@ -215,15 +220,55 @@ def _progress(total: int, progress: bool) -> Any:
 
 
 # -- OPV2V ----------------------------------------------------------------------------------------
-def _folder_id(agent_id: int, agent_type: str) -> int:
-    """OPV2V / V2XSet folder id: roadside units negative, vehicles non-negative."""
-    if agent_type == "rsu":
-        if agent_id == 0:
-            raise ValueError("a roadside unit with world id 0 cannot get a negative OPV2V folder id")
-        return -abs(agent_id)
-    if agent_id < 0:
-        raise ValueError(f"a vehicle with a negative world id {agent_id} would be read as a roadside unit")
-    return agent_id
+MAX_CAV = 5
+"""Agents per scenario an OPV2V export keeps by default: OpenCOOD's shipped configs and HEAL's OPV2V
+loader read ``max_cav: 5`` and drop the rest of their order, the roadside unit first."""
+
+
+@dataclass(frozen=True)
+class OPV2VAgents:
+    """Which agents of a sequence an OPV2V export writes, and their folder ids (issue 32).
+
+    OpenCOOD's ego is the first CAV folder in *string* order after moving only the first folder to
+    the end when it is negative; ``max_cav`` keeps the first of that order. So the folders are
+    chosen for its rule: the agents kept are the ego, the first roadside unit, then the other
+    vehicles in the generator's order, then the other roadside units, cut at ``max_cav``; vehicles
+    get ids ``base, base + 1, ...`` (equal digit counts, so string order is numeric order; the ego
+    ``base``), the first roadside unit ``-base`` (V2XSet's negative id), a further one ``base + k``
+    after the vehicles (a second negative id would become OpenCOOD's ego). ``base`` is a power of
+    ten above every id of the sequence, so no folder id is an object's. ``world_ids`` maps each
+    folder id back to the world id, which the exporter records and our reader restores."""
+
+    indices: tuple[int, ...]  # agent indices written, in the generator's order (the ego first)
+    folders: tuple[int, ...]  # their folder ids
+    world_ids: dict[int, int]  # folder id -> world id
+    left_out: tuple[int, ...]  # world ids of the agents not written (max_cav)
+
+
+def opv2v_agents(truths: Sequence[Frame], max_cav: int | None = MAX_CAV) -> OPV2VAgents:
+    """The agents an OPV2V export of one sequence writes and their folder ids (:class:`OPV2VAgents`)."""
+    if max_cav is not None and not (isinstance(max_cav, int) and not isinstance(max_cav, bool) and max_cav >= 1):
+        raise ValueError(f"export_opv2v max_cav must be an int >= 1 or None (every agent); got {max_cav!r}")
+    first = truths[0]
+    types = [str(t) for t in first.agent_types]
+    rsus = [a for a in range(1, len(types)) if types[a] == "rsu"]
+    cavs = [a for a in range(1, len(types)) if types[a] != "rsu"]
+    order = [0, *rsus[:1], *cavs, *rsus[1:]]
+    kept = order if max_cav is None else order[:max_cav]
+    top = max([0, *(int(abs(i)) for f in truths for i in (*f.object_ids, *f.agent_ids))])
+    base = 10 ** len(str(top + len(order)))
+    folders, next_id, negative_used = [], base, False
+    for a in kept:
+        if types[a] == "rsu" and not negative_used and a != 0:
+            folders.append(-base)
+            negative_used = True
+        else:
+            folders.append(next_id)
+            next_id += 1
+    world = {f: int(first.agent_ids[a]) for f, a in zip(folders, kept)}
+    left = tuple(int(first.agent_ids[a]) for a in order[len(kept):])
+    pairs = sorted(zip(kept, folders))  # written (and listed in agent_order) in the generator's order
+    return OPV2VAgents(tuple(a for a, _ in pairs), tuple(f for _, f in pairs), world, left)
 
 
 def _pose_list(pose: np.ndarray, z: float) -> list[float]:
@@ -232,41 +277,66 @@ def _pose_list(pose: np.ndarray, z: float) -> list[float]:
 
 def export_opv2v(source: FrameSource, out_dir: str | os.PathLike[str], split: str = "test", domain: str | None = None,
                  sequences: Sequence[int] | None = None, overwrite: bool = False, progress: bool = True,
-                 hit_ids: bool = True, encoding: str = "binary") -> Path:
+                 hit_ids: bool = True, encoding: str = "binary", max_cav: int | None = MAX_CAV) -> Path:
     """Write ``sequences`` (default all) of ``source`` in the OPV2V layout under ``out_dir/split``
     (module docstring), the scans of ``domain`` (default the source's first); returns ``out_dir``.
-    ``hit_ids=False`` leaves the ``hit_id`` field out (the reader then uses points in boxes)."""
+    ``hit_ids=False`` leaves the ``hit_id`` field out (the reader then uses points in boxes);
+    ``max_cav`` agents per scenario at most (:class:`OPV2VAgents`; None: every agent)."""
     if split not in ("train", "validate", "test"):
         raise ValueError(f"export_opv2v split must be train, validate or test; got {split!r}")
     domain = _domain(source, domain)
     chosen = _sequences(source, sequences)
     total = sum(source.sequence_length(s) for s in chosen)
+    left_out = {}
     with _atomic_folder(out_dir, overwrite) as tmp, _progress(total, progress) as bar:
         for k, s in enumerate(chosen):
             truths = [source.truth(s, t) for t in range(source.sequence_length(s))]
             dt = _frame_dt(source, s, truths)
             first = truths[0]
-            folders = [_folder_id(int(i), str(ty)) for i, ty in zip(first.agent_ids, first.agent_types)]
+            agents = opv2v_agents(truths, max_cav)
+            if agents.left_out:
+                left_out[str(s)] = list(agents.left_out)
+            ids = _IdMap({w: f for f, w in agents.world_ids.items()})
             scenario = f"{split}/seq_{k:04d}"
             protocol = {"description": f"hydra-env export of sequence {s} ({domain} scans)",
-                        EXTENSION_KEY: {"version": 1, "agent_order": folders,
-                                        "agent_types": [str(v) for v in first.agent_types], "frame_dt": dt,
-                                        "domain": domain, "sequence": s}}
+                        EXTENSION_KEY: {"version": 2, "agent_order": list(agents.folders),
+                                        "agent_types": [str(first.agent_types[a]) for a in agents.indices],
+                                        "world_ids": {int(f): w for f, w in agents.world_ids.items()},
+                                        "frame_dt": dt / OPV2V_TICKS_PER_FRAME, "domain": domain, "sequence": s}}
             _put(tmp, f"{scenario}/{PROTOCOL_FILE}", dump_yaml(protocol))
             for t, truth in enumerate(truths):
                 if truth.agent_ids.tolist() != first.agent_ids.tolist():
                     raise ValueError(f"sequence {s}: the agents change at frame {t}; OPV2V scenarios keep theirs")
-                for a, folder in enumerate(folders):
+                stem = f"{t * OPV2V_TICKS_PER_FRAME:06d}"
+                for a, folder in zip(agents.indices, agents.folders):
                     scan = source.scan(s, t, a, domain)
-                    _put(tmp, f"{scenario}/{folder}/{t:06d}.yaml", dump_yaml(_opv2v_record(truths, t, a, scan.hit_ids, dt)))
-                    _put(tmp, f"{scenario}/{folder}/{t:06d}.pcd",
-                         encode_pcd(scan.points, scan.hit_ids if hit_ids else None, "opv2v", encoding))
+                    record = _opv2v_record(truths, t, a, scan.hit_ids, dt, ids)
+                    _put(tmp, f"{scenario}/{folder}/{stem}.yaml", dump_yaml(record))
+                    _put(tmp, f"{scenario}/{folder}/{stem}.pcd",
+                         encode_pcd(scan.points, ids(scan.hit_ids) if hit_ids else None, "opv2v", encoding))
                 bar.update(1)
-        _write_marker(tmp, "opv2v", source, domain, chosen, {"split": split, "hit_ids": hit_ids})
+        _write_marker(tmp, "opv2v", source, domain, chosen, {"split": split, "hit_ids": hit_ids, "max_cav": max_cav,
+                                                               "left_out": left_out})
     return Path(out_dir)
 
 
-def _opv2v_record(truths: Sequence[Frame], t: int, a: int, scan_hit_ids: np.ndarray, dt: float) -> dict[str, Any]:
+class _IdMap:
+    """World ids to exported ids: the agents' folder ids, every other id unchanged (vectorised)."""
+
+    def __init__(self, mapping: dict[int, int]) -> None:
+        self.keys = np.array(sorted(mapping), dtype=np.int64)
+        self.values = np.array([mapping[k] for k in sorted(mapping)], dtype=np.int64)
+
+    def __call__(self, ids: np.ndarray) -> np.ndarray:
+        ids = np.asarray(ids, dtype=np.int64)
+        if not len(self.keys) or not ids.size:
+            return ids.copy()
+        pos = np.clip(np.searchsorted(self.keys, ids), 0, len(self.keys) - 1)
+        return np.where(self.keys[pos] == ids, self.values[pos], ids)
+
+
+def _opv2v_record(truths: Sequence[Frame], t: int, a: int, scan_hit_ids: np.ndarray, dt: float,
+                  ids_out: _IdMap) -> dict[str, Any]:
     truth = truths[t]
     pose = truth.agent_poses[a]
     seen = _hit_mask(truth, scan_hit_ids, int(truth.agent_ids[a]))
@@ -277,7 +347,7 @@ def _opv2v_record(truths: Sequence[Frame], t: int, a: int, scan_hit_ids: np.ndar
                          "extent": [float(b[3] / 2), float(b[4] / 2), float(b[5] / 2)],
                          "angle": [0.0, float(np.degrees(b[6])), 0.0], "speed": float(v),
                          "obj_type": EXPORT_TYPES[int(lbl)]}
-                for i, b, lbl, v in zip(ids, boxes, labels, speeds)}
+                for i, b, lbl, v in zip(ids_out(ids), boxes, labels, speeds)}
     ground = _pose_list(pose, 0.0)
     return {"lidar_pose": _pose_list(pose, truth.agent_sensor_heights[a]), "true_ego_pos": ground,
             "predicted_ego_pos": list(ground), "ego_speed": float(own), "vehicles": vehicles}

@@ -17,8 +17,10 @@ name contains ``additional`` are skipped, as OpenCOOD does.
   (``1.yaml`` and ``01.yaml`` both are refused), each agent id once per scenario (folders ``6``
   and ``06`` both are refused). A frame's timestamp is ``round(frame number x frame_dt, 9)``: ``frame_dt`` 0.05 s
   (OPV2V numbers CARLA's 20 Hz ticks and records every second one).
-* **Agents**: OpenCOOD's order: agent folders sorted by name, negative ids (V2XSet's roadside units,
-  type ``"rsu"``) moved to the end; the first is the ego.
+* **Agents**: agent folders sorted by name, every negative id (V2XSet's roadside units, type
+  ``"rsu"``) moved to the end; the first is the ego. ``ego="opencood"`` takes OpenCOOD's and HEAL's
+  rule instead: folders sorted as *strings*, only the first moved to the end when it is negative
+  (``basedataset.py``: with two roadside units, one of them is their ego).
 * **Objects** of a frame: the union of the agents' ``vehicles`` (first listing wins), sorted by id;
   labels by :mod:`~hydra_env.data.formats.classes`; boxes by
   :func:`~hydra_env.data.formats.geometry.opv2v_boxes`.
@@ -29,8 +31,11 @@ name contains ``additional`` are skipped, as OpenCOOD does.
   points inside the boxes the agent lists (its ``vehicles`` are what its LiDAR hits).
 
 hydra-env's exporter adds a ``hydra_env`` mapping to ``data_protocol.yaml`` (``agent_order``,
-``agent_types``, ``frame_dt``); when present it overrides the rules above, so an exported copy
-reads back with the generator's agent order and timestamps. Real datasets have none.
+``agent_types``, ``frame_dt`` and, from version 2, ``world_ids``: folder id -> the agent's world id,
+which the reader gives the agent, its listings as an object and its points' hit ids); when present
+it overrides the rules above (``ego="opencood"`` ignores it and reads as OpenCOOD does), so an
+exported copy reads back with the generator's agent order, ids and timestamps. Real datasets have
+none: an agent's id is then its folder's (a roadside unit's negative).
 
 Every folder and file read must stay inside ``root`` once symlinks are resolved
 (:func:`~hydra_env.data.formats.recorded.inside`); positions, angles and extents must lie within
@@ -55,12 +60,13 @@ from hydra_env.data.formats import fields
 from hydra_env.data.formats.classes import label_of
 from hydra_env.data.formats.errors import DatasetFormatError, format_error
 from hydra_env.data.formats.geometry import opv2v_boxes, opv2v_levelling
-from hydra_env.data.formats.pcd import read_pcd
+from hydra_env.data.formats.pcd import PointCloudData, read_pcd
 from hydra_env.data.formats.recorded import (ALL_DOMAINS, AgentRecord, BoxMargins, RecordedDataset, RecordedFrame,
                                              assemble_frame, inside)
 from hydra_env.data.formats.yaml_io import load_yaml
 
-__all__ = ["EXTENSION_KEY", "OPV2V_FRAME_DT", "OPV2V_SPLITS", "OPV2VDataset", "PROTOCOL_FILE"]
+__all__ = ["EGO_RULES", "EXTENSION_KEY", "OPV2V_FRAME_DT", "OPV2V_SPLITS", "OPV2V_TICKS_PER_FRAME", "OPV2VDataset",
+           "PROTOCOL_FILE"]
 
 OPV2V_SPLITS = ("train", "validate", "test")
 PROTOCOL_FILE = "data_protocol.yaml"
@@ -68,6 +74,12 @@ EXTENSION_KEY = "hydra_env"
 """Key of hydra-env's optional mapping in ``data_protocol.yaml`` (module docstring)."""
 OPV2V_FRAME_DT = 0.05
 """Seconds per frame number in OPV2V file names (CARLA's 20 Hz tick)."""
+OPV2V_TICKS_PER_FRAME = 2
+"""OPV2V records every second CARLA tick (10 Hz): file ``000068`` is followed by ``000070``. hydra-env's
+exporter numbers its 10 Hz frames the same way (``2 t``), so the files' timestamps are right without
+``data_protocol.yaml``."""
+EGO_RULES = ("hydra", "opencood")
+"""Agent orders of :class:`OPV2VDataset` without hydra-env's ``agent_order`` (module docstring)."""
 
 _AGENT_DIR = re.compile(r"-?[0-9]{1,18}")
 """An agent folder's name: an int64 id in ASCII digits (``\\d`` would take ``'٦'``), negative for RSUs."""
@@ -86,6 +98,7 @@ class _Scenario:
     agent_dirs: tuple[Path, ...]
     frames: tuple[str, ...]
     timestamps: tuple[float, ...]
+    world_ids: tuple[tuple[int, int], ...] = ()  # (folder id, world id) of an export's agents
 
 
 def _frame_key(stem: str) -> int:
@@ -98,7 +111,7 @@ class OPV2VDataset(RecordedDataset):
 
     ``split`` is one of ``train``, ``validate``, ``test`` (a folder of ``root``), or None when
     ``root`` is the split folder itself. ``domains``: the names its one LiDAR is served under.
-    ``margins``: the points-in-box fallback. A wrong root, an empty split, mismatched frame lists,
+    ``margins``: the points-in-box fallback. ``ego``: the agent order (:data:`EGO_RULES`). A wrong root, an empty split, mismatched frame lists,
     a yaml without ``lidar_pose`` or an unreadable pcd raise :class:`DatasetFormatError` naming
     the file (the files of a frame are read when it is first asked for)."""
 
@@ -106,8 +119,11 @@ class OPV2VDataset(RecordedDataset):
 
     def __init__(self, root: str | os.PathLike[str], split: str | None = "test",
                  domains: tuple[str, ...] = ALL_DOMAINS, cache_frames: int = 8,
-                 margins: BoxMargins = BoxMargins(), frame_dt: float = OPV2V_FRAME_DT) -> None:
+                 margins: BoxMargins = BoxMargins(), frame_dt: float = OPV2V_FRAME_DT, ego: str = "hydra") -> None:
         self.root = Path(root)
+        if ego not in EGO_RULES:
+            raise ValueError(f"OPV2VDataset ego must be one of {list(EGO_RULES)}; got {ego!r}")
+        self.ego = ego
         if not self.root.is_dir():
             raise DatasetFormatError(f"{self.root}: OPV2V dataset root is not a folder", self.root)
         if split is not None and (not isinstance(split, str) or "/" in split or split in ("", ".", "..")):
@@ -145,7 +161,7 @@ class OPV2VDataset(RecordedDataset):
         _once_each(sorted(p.name for p in dirs), path, "agent folders", "agent")
         for d in dirs:
             inside(self.root, d.relative_to(self.root), "agent folder")
-        ext = self._extension(path)
+        ext = {} if self.ego == "opencood" else self._extension(path)  # "opencood": read as OpenCOOD does
         frames: dict[str, list[str]] = {}
         for d in dirs:
             names = {p.name for p in d.iterdir()}
@@ -155,7 +171,7 @@ class OPV2VDataset(RecordedDataset):
                 raise DatasetFormatError(f"{d / (missing[0] + '.pcd')}: point cloud file is missing (its yaml "
                                          f"{missing[0]}.yaml exists)", d / (missing[0] + ".pcd"))
             frames[d.name] = stems
-        order = self._order([d.name for d in dirs], ext, path)
+        order = self._order([d.name for d in dirs], ext, path, self.ego)
         first = order[0]
         for name in order[1:]:
             a, b = set(frames[first]), set(frames[name])
@@ -175,8 +191,25 @@ class OPV2VDataset(RecordedDataset):
         elif not (isinstance(types, list) and len(types) == len(ids) and all(t in ("cav", "rsu") for t in types)):
             raise format_error(path / PROTOCOL_FILE, f"must list 'cav' or 'rsu' for each of {len(ids)} agents",
                                f"{EXTENSION_KEY}.agent_types", types)
-        return _Scenario(path.name, path, tuple(ids), tuple(types), tuple(path / n for n in order), tuple(stems),
-                         tuple(round(n * dt, 9) for n in numbers))
+        world = self._world_ids(ext, ids, path)
+        return _Scenario(path.name, path, tuple(world.get(i, i) for i in ids), tuple(types), tuple(path / n for n in order),
+                         tuple(stems), tuple(round(n * dt, 9) for n in numbers), tuple(sorted(world.items())))
+
+    @staticmethod
+    def _world_ids(ext: Mapping[str, Any], folders: list[int], path: Path) -> dict[int, int]:
+        """The extension's ``world_ids`` (folder id -> world id; {} without): one int per agent folder,
+        no two alike."""
+        raw = ext.get("world_ids")
+        if raw is None:
+            return {}
+        where = path / PROTOCOL_FILE
+        table = fields.mapping(raw, where, f"{EXTENSION_KEY}.world_ids")
+        out = {fields.integer(k, where, f"{EXTENSION_KEY}.world_ids (a folder id)", strings=True):
+               fields.integer(v, where, f"{EXTENSION_KEY}.world_ids[{show(k)}]") for k, v in table.items()}
+        if sorted(out) != sorted(folders) or len(set(out.values())) != len(out):
+            raise format_error(where, f"must map each of the agent folders {sorted(folders)} to a distinct world id",
+                               f"{EXTENSION_KEY}.world_ids", raw)
+        return out
 
     def _extension(self, path: Path) -> Mapping[str, Any]:
         """hydra-env's mapping in ``data_protocol.yaml`` ({} when the file or the key is absent)."""
@@ -189,8 +222,8 @@ class OPV2VDataset(RecordedDataset):
         return fields.mapping(data[EXTENSION_KEY], protocol, EXTENSION_KEY)
 
     @staticmethod
-    def _order(names: list[str], ext: Mapping[str, Any], path: Path) -> list[str]:
-        """Agent folders in order: the extension's ``agent_order``, else OpenCOOD's rule."""
+    def _order(names: list[str], ext: Mapping[str, Any], path: Path, ego: str = "hydra") -> list[str]:
+        """Agent folders in order: the extension's ``agent_order``, else the ``ego`` rule (module docstring)."""
         if "agent_order" in ext:
             raw = ext["agent_order"]
             named = isinstance(raw, list) and all(isinstance(v, str) or (is_int(v) and abs(v) <= INT64_MAX) for v in raw)
@@ -200,6 +233,8 @@ class OPV2VDataset(RecordedDataset):
                                    f"{EXTENSION_KEY}.agent_order", ext["agent_order"])
             return order
         ordered = sorted(names)
+        if ego == "opencood":  # basedataset.py: one negative folder moved to the end, string order otherwise
+            return ordered[1:] + ordered[:1] if int(ordered[0]) < 0 else ordered
         return [n for n in ordered if int(n) >= 0] + [n for n in ordered if int(n) < 0]
 
     # -- frames -------------------------------------------------------------------------------
@@ -208,6 +243,7 @@ class OPV2VDataset(RecordedDataset):
         stem = sc.frames[index]
         agents: list[AgentRecord] = []
         objects: dict[int, tuple[int, np.ndarray]] = {}
+        to_world = _IdRestore(dict(sc.world_ids))
         for agent_id, agent_type, folder in zip(sc.agent_ids, sc.agent_types, sc.agent_dirs):
             rel = folder.relative_to(self.root)
             path = inside(self.root, rel / f"{stem}.yaml", "frame file")
@@ -218,9 +254,10 @@ class OPV2VDataset(RecordedDataset):
             true_pos = record.get("true_ego_pos")
             ground = 0.0 if true_pos is None else float(_pose(true_pos, path, "true_ego_pos")[2])
             ids, labels, boxes = _vehicles(record.get("vehicles") or {}, path)
+            ids = to_world(ids)
             for i, lbl, box in zip(ids.tolist(), labels.tolist(), boxes):
                 objects.setdefault(i, (lbl, box))
-            cloud = read_pcd(inside(self.root, rel / f"{stem}.pcd", "point cloud file"))
+            cloud = to_world.cloud(read_pcd(inside(self.root, rel / f"{stem}.pcd", "point cloud file")))
             agents.append(AgentRecord(agent_id, agent_type, np.array([pose[0], pose[1], np.radians(pose[4])]),
                                       float(pose[2]), ground, opv2v_levelling(pose[3], pose[5]), cloud, ids))
         order = sorted(objects)
@@ -234,6 +271,25 @@ class OPV2VDataset(RecordedDataset):
         self._check_index(sequence, index)
         sc = self.scenarios[sequence]
         return sc.agent_dirs[agent] / f"{sc.frames[index]}{suffix}"
+
+
+class _IdRestore:
+    """Exported ids back to world ids (an export's ``world_ids``; identity without), vectorised."""
+
+    def __init__(self, mapping: dict[int, int]) -> None:
+        self.keys = np.array(sorted(mapping), dtype=np.int64)
+        self.values = np.array([mapping[k] for k in sorted(mapping)], dtype=np.int64)
+
+    def __call__(self, ids: np.ndarray) -> np.ndarray:
+        if not len(self.keys) or not len(ids):
+            return ids
+        pos = np.clip(np.searchsorted(self.keys, ids), 0, len(self.keys) - 1)
+        return np.where(self.keys[pos] == ids, self.values[pos], ids)
+
+    def cloud(self, cloud: PointCloudData) -> PointCloudData:
+        if cloud.hit_ids is None or not len(self.keys):
+            return cloud
+        return PointCloudData(cloud.points, self(cloud.hit_ids))
 
 
 def _once_each(names: list[str], where: Path, what: str, noun: str) -> None:

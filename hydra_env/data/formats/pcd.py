@@ -11,7 +11,8 @@ Reading takes any of PCL's encodings (ascii, binary, binary_compressed) and any 
   (``GROUND_ID`` for the ground); readers use it when present, else derive hit ids from boxes.
 
 Writing makes the two layouts' files: ``style="opv2v"`` writes ``x y z rgb intensity`` (the packed
-colour for OpenCOOD / Open3D, the exact float32 intensity for us), ``style="dair"`` writes DAIR's
+colour for OpenCOOD / Open3D, ``TYPE U`` as Open3D 0.20 writes it, and the exact float32 intensity
+for us), ``style="dair"`` writes DAIR's
 ``x y z intensity``; both add ``hit_id`` when given. Open3D and PCL skip fields they do not know,
 so the extra fields keep the files readable by the reference tools. float32 values are written
 as their bits (binary encodings), so they read back exactly.
@@ -333,9 +334,12 @@ def read_pcd(path: str | os.PathLike[str]) -> PointCloudData:
 
 
 def _packed_red(intensity: np.ndarray) -> np.ndarray:
-    """Open3D's packed colour with ``round(255 * clip(intensity, 0, 1))`` in every channel (grey)."""
+    """Open3D's packed colour, ``(R << 16) | (G << 8) | B`` as uint32 (``TYPE U``, as Open3D 0.20 writes
+    it), with ``round(255 * clip(intensity, 0, 1))`` in every channel (grey). Open3D <= 0.19 wrote the
+    same bytes as ``TYPE F``; in ascii that float prints as 0.0000000000 (a denormal), so OpenCOOD read
+    no intensity from such a file: ``TYPE U`` prints the integer."""
     level = np.rint(np.clip(intensity.astype(np.float64), 0.0, 1.0) * 255.0).astype(np.uint32)
-    return ((level << 16) | (level << 8) | level).astype(np.uint32).view(np.float32)
+    return ((level << 16) | (level << 8) | level).astype(np.uint32)
 
 
 def encode_pcd(points: np.ndarray, hit_ids: np.ndarray | None = None, style: str = "opv2v",
@@ -357,7 +361,7 @@ def encode_pcd(points: np.ndarray, hit_ids: np.ndarray | None = None, style: str
     if style == "opv2v":
         columns.append(_packed_red(pts[:, 3]))
         fields.append("rgb")
-        types.append(np.float32)
+        types.append(np.uint32)
     columns.append(pts[:, 3])
     fields.append("intensity")
     types.append(np.float32)
