@@ -6,7 +6,7 @@ Layout (HEAL / CoAlign's ``dairv2x`` datasets)::
                                                cooperative_label_path, system_error_offset {delta_x, delta_y}
     ROOT/cooperative/label_world/<veh id>.json world-frame boxes: type, world_8_points (8 x 3)
     ROOT/vehicle-side/data_info.json           per frame: pointcloud_path, pointcloud_timestamp, batch_id
-    ROOT/vehicle-side/velodyne/<id>.pcd        x y z intensity
+    ROOT/vehicle-side/velodyne/<id>.pcd        x y z intensity (0-255)
     ROOT/vehicle-side/calib/lidar_to_novatel/<id>.json     {"transform": {"rotation", "translation"}}
     ROOT/vehicle-side/calib/novatel_to_world/<id>.json     {"rotation", "translation"}
     ROOT/infrastructure-side/velodyne/<id>.pcd, calib/virtuallidar_to_world/<id>.json, data_info.json
@@ -28,6 +28,7 @@ Layout (HEAL / CoAlign's ``dairv2x`` datasets)::
   cooperative boxes.
 * ``split``: None for every pair, or a JSON list of vehicle frame ids (HEAL's ``train.json`` /
   ``val.json``).
+* **Intensity**: the ``intensity`` field over :data:`INTENSITY_SCALE` (256), as HEAL reads it.
 
 hydra-env's exporter adds, per pair, a ``hydra_env`` mapping (``vehicle_id``,
 ``infrastructure_id``, ``ground_z``, ``frame``, ``frame_dt``) and per box a ``hydra_id``; when
@@ -61,18 +62,24 @@ from hydra_env.data.formats.classes import label_of
 from hydra_env.data.formats.errors import DatasetFormatError, format_error
 from hydra_env.data.formats.geometry import ROTATION_TOLERANCE, corners_to_boxes, level_matrix, rotation_defect
 from hydra_env.data.formats.opv2v import EXTENSION_KEY
-from hydra_env.data.formats.pcd import read_pcd
+from hydra_env.data.formats.pcd import PointCloudData, read_pcd
 from hydra_env.data.formats.recorded import (ALL_DOMAINS, AgentRecord, BoxMargins, RecordedDataset, RecordedFrame,
                                              assemble_frame, inside)
 from hydra_env.data.formats.yaml_io import load_json
 
-__all__ = ["DAIRV2XDataset", "DEFAULT_HEIGHTS", "INFRASTRUCTURE_ID", "VEHICLE_ID"]
+__all__ = ["DAIRV2XDataset", "DAIR_SPLITS", "DEFAULT_HEIGHTS", "INFRASTRUCTURE_ID", "INTENSITY_SCALE", "VEHICLE_ID"]
 
 VEHICLE_ID = -2
 """World id of the vehicle-side agent when the pair records none (not an object id: objects count from 0)."""
 INFRASTRUCTURE_ID = -3
 """World id of the infrastructure-side agent when the pair records none."""
 DEFAULT_HEIGHTS = {"cav": 1.7, "rsu": 5.5}
+INTENSITY_SCALE = 256.0
+"""DAIR-V2X's clouds hold intensity 0-255; HEAL's, CoAlign's and DAIR-V2X's own ``read_pcd`` divide it by
+256 (``pc_data["intensity"] / 256.0``), and so does our reader; our exporter writes ``256 x`` the
+intensity, so that it reads back exactly (a power of two)."""
+DAIR_SPLITS = ("train", "val")
+"""HEAL's split files, ``<root>/train.json`` and ``<root>/val.json``: lists of vehicle frame ids."""
 """Sensor heights (m) used for a frame without labelled boxes to find the ground by."""
 
 _ASCII_DIGITS = re.compile(r"[0-9]+")
@@ -250,7 +257,7 @@ class DAIRV2XDataset(RecordedDataset):
                                                   (infra, pair.infra_pcd, "rsu", pair.agent_ids[1])):
             pose, z, level = level_matrix(matrix)
             g = z - DEFAULT_HEIGHTS[agent_type] if ground is None else float(ground)
-            agents.append(AgentRecord(agent_id, agent_type, pose, z, g, level, read_pcd(pcd), None))
+            agents.append(AgentRecord(agent_id, agent_type, pose, z, g, level, _normalised(read_pcd(pcd)), None))
         if pair.timestamp is not None:
             timestamp = pair.timestamp
         else:
@@ -333,6 +340,14 @@ class DAIRV2XDataset(RecordedDataset):
         m[:3, :3] = r
         m[:3, 3] = t + np.array([offset[0], offset[1], 0.0])
         return m
+
+
+def _normalised(cloud: PointCloudData) -> PointCloudData:
+    """A DAIR cloud with its ``intensity`` (0-255 in DAIR-V2X's files) over :data:`INTENSITY_SCALE`, as
+    HEAL's, CoAlign's and DAIR-V2X's ``read_pcd`` divide it."""
+    points = cloud.points.copy()
+    points[:, 3] /= np.float32(INTENSITY_SCALE)
+    return PointCloudData(points, cloud.hit_ids)
 
 
 def _check_box_sizes(boxes: np.ndarray, positions: list[int], path: Path) -> None:

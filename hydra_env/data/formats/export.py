@@ -51,6 +51,7 @@ from tqdm.auto import tqdm
 
 from hydra_env.core.manifest import NotOursError, OwnFiles, list_own_files, own_files, read_record
 from hydra_env.data.formats.classes import EXPORT_TYPES
+from hydra_env.data.formats.dair import DAIR_SPLITS, INTENSITY_SCALE
 from hydra_env.data.formats.errors import DatasetFormatError
 from hydra_env.data.formats.geometry import boxes_to_corners, rot_z
 from hydra_env.data.formats.opv2v import EXTENSION_KEY, OPV2V_TICKS_PER_FRAME, PROTOCOL_FILE
@@ -77,10 +78,10 @@ EXPORT_MARKER_MAX_BYTES = 256 * 2**20
 _EXPORT_FILES = re.compile(
     r"(train|validate|test)/seq_\d{4,}/(data_protocol\.yaml|-?\d+/\d{6,}\.(yaml|pcd))"
     r"|(vehicle|infrastructure)-side/velodyne/\d{6,}\.pcd|(vehicle|infrastructure)-side/data_info\.json"
-    r"|vehicle-side/label/lidar/\d{6,}\.json|infrastructure-side/label/virtuallidar/\d{6,}\.json"
+    r"|vehicle-side/label/lidar(_backup)?/\d{6,}\.json|infrastructure-side/label/virtuallidar/\d{6,}\.json"
     r"|vehicle-side/calib/(lidar_to_novatel|novatel_to_world)/\d{6,}\.json"
     r"|infrastructure-side/calib/virtuallidar_to_world/\d{6,}\.json"
-    r"|cooperative/(label_world/\d{6,}\.json|data_info\.json)")
+    r"|cooperative/(label_world(_backup)?/\d{6,}\.json|data_info\.json)|(train|val)\.json")
 """The files the OPV2V and DAIR writers write besides the marker: the only ones a marker may list."""
 
 DAIR_TIMESTAMP_BASE_US = 1_626_000_000_000_000
@@ -371,10 +372,14 @@ def _side_labels(truth: Frame, mask: np.ndarray, pose: np.ndarray, z: float) -> 
 def export_dair(source: FrameSource, out_dir: str | os.PathLike[str], domain: str | None = None,
                 sequences: Sequence[int] | None = None, overwrite: bool = False, progress: bool = True,
                 hit_ids: bool = True, encoding: str = "binary",
-                pairs: Callable[[FrameSource, Sequence[int]], list[tuple[int, int]]] = dair_pairs) -> Path:
+                pairs: Callable[[FrameSource, Sequence[int]], list[tuple[int, int]]] = dair_pairs,
+                split: str = "val") -> Path:
     """Write ``sequences`` (default all) of ``source`` in DAIR-V2X-C's layout (module docstring):
-    per sequence the agents ``pairs`` picks (default: the ego and its first roadside unit); returns
-    ``out_dir``."""
+    per sequence the agents ``pairs`` picks (default: the ego and its first roadside unit); every
+    vehicle frame listed in ``<split>.json`` (``train`` or ``val``: HEAL's split files; the other one
+    written empty); returns ``out_dir``."""
+    if split not in DAIR_SPLITS:
+        raise ValueError(f"export_dair split must be one of {list(DAIR_SPLITS)} (HEAL's split files); got {split!r}")
     domain = _domain(source, domain)
     chosen = _sequences(source, sequences)
     chosen_pairs = pairs(source, chosen)
@@ -396,9 +401,14 @@ def export_dair(source: FrameSource, out_dir: str | os.PathLike[str], domain: st
                                                     ("i", ia, iid, "infrastructure-side", "virtuallidar")):
                     pose, z = truth.agent_poses[a], float(truth.agent_sensor_heights[a])
                     scan = scans[side]
+                    scaled = scan.points.astype(np.float32)  # DAIR's 0-255 intensity (INTENSITY_SCALE: exact)
+                    scaled[:, 3] *= np.float32(INTENSITY_SCALE)
                     _put(tmp, f"{prefix}/velodyne/{fid}.pcd",
-                         encode_pcd(scan.points, scan.hit_ids if hit_ids else None, "dair", encoding))
-                    _put(tmp, f"{prefix}/label/{lidar}/{fid}.json", dump_json(_side_labels(truth, masks[side], pose, z)))
+                         encode_pcd(scaled, scan.hit_ids if hit_ids else None, "dair", encoding))
+                    labels = dump_json(_side_labels(truth, masks[side], pose, z))
+                    _put(tmp, f"{prefix}/label/{lidar}/{fid}.json", labels)
+                    if side == "v":  # HEAL reads both: label/lidar (all) and label/lidar_backup (front view)
+                        _put(tmp, f"{prefix}/label/lidar_backup/{fid}.json", labels)
                     info = {"frame_id": fid, "pointcloud_path": f"velodyne/{fid}.pcd", "pointcloud_timestamp": stamp,
                             "image_path": f"image/{fid}.jpg", "batch_id": str(k), "label_lidar_std_path": f"label/{lidar}/{fid}.json"}
                     if side == "v":
@@ -420,6 +430,7 @@ def export_dair(source: FrameSource, out_dir: str | os.PathLike[str], domain: st
                          for i, lbl, b, c in zip(truth.object_ids[either], truth.object_labels[either],
                                                  truth.object_boxes[either], boxes_to_corners(truth.object_boxes[either]))]
                 _put(tmp, f"cooperative/label_world/{vid}.json", dump_json(world))
+                _put(tmp, f"cooperative/label_world_backup/{vid}.json", dump_json(world))  # HEAL's vehicles_front
                 coop.append({"vehicle_image_path": f"vehicle-side/image/{vid}.jpg",
                              "vehicle_pointcloud_path": f"vehicle-side/velodyne/{vid}.pcd",
                              "infrastructure_image_path": f"infrastructure-side/image/{iid}.jpg",
@@ -431,7 +442,11 @@ def export_dair(source: FrameSource, out_dir: str | os.PathLike[str], domain: st
                                              "sequence": s, "frame": t, "frame_dt": dt}})
                 bar.update(1)
         _put(tmp, "cooperative/data_info.json", dump_json(coop))
+        frames = [Path(c["vehicle_pointcloud_path"]).stem for c in coop]
+        for name in DAIR_SPLITS:
+            _put(tmp, f"{name}.json", dump_json(frames if name == split else []))
         _put(tmp, "vehicle-side/data_info.json", dump_json(veh_info))
         _put(tmp, "infrastructure-side/data_info.json", dump_json(inf_info))
-        _write_marker(tmp, "dair", source, domain, chosen, {"pairs": [list(p) for p in chosen_pairs], "hit_ids": hit_ids})
+        _write_marker(tmp, "dair", source, domain, chosen, {"pairs": [list(p) for p in chosen_pairs], "hit_ids": hit_ids,
+                                                              "split": split})
     return Path(out_dir)
