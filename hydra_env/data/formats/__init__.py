@@ -1,6 +1,7 @@
 """Recorded datasets as frame sources, and writers of their layouts.
 
 * :class:`OPV2VDataset` - OPV2V / V2XSet / OPV2V-H (``{train,validate,test}/<scenario>/<agent>/<frame>.yaml|.pcd``);
+* :class:`V2XRealDataset` - V2X-Real (OPV2V's layout, ``.bin`` clouds, its ``dataset_mode``);
 * :class:`DAIRV2XDataset` - DAIR-V2X-C (``cooperative/``, ``vehicle-side/``, ``infrastructure-side/``);
 * :func:`export_opv2v`, :func:`export_dair` - a frame source (the synthetic world) written in those
   layouts, all or nothing;
@@ -8,7 +9,7 @@
 
 By job: ``pcd`` (point clouds), ``yaml_io`` (safe yaml / JSON), ``fields`` (typed fields with
 errors naming file, field, value), ``geometry`` (poses and boxes), ``classes`` (the class map),
-``recorded`` (the shared frame-source side), ``opv2v``, ``dair`` (readers), ``export`` (writers),
+``recorded`` (the shared frame-source side), ``opv2v``, ``v2xreal``, ``dair`` (readers), ``export`` (writers),
 ``views`` (agent subsets), ``errors``. Reading and writing need the ``[datasets]`` extra
 (``pypcd4``, ``PyYAML``); importing this package does not. Conventions: ``docs/datasets.md``.
 """
@@ -24,14 +25,15 @@ from hydra_env.data.formats.errors import DatasetFormatError
 from hydra_env.data.formats.export import export_dair, export_opv2v
 from hydra_env.data.formats.opv2v import OPV2VDataset
 from hydra_env.data.formats.recorded import ALL_DOMAINS, BoxMargins, RecordedDataset
+from hydra_env.data.formats.v2xreal import V2XRealDataset
 from hydra_env.data.formats.views import AgentSelection, SequenceSelection, dair_pairs
 from hydra_env.data.frame import FrameSource
 
 __all__ = ["ALL_DOMAINS", "CLASS_MAP", "EXPORT_FORMATS", "FORMATS", "IGNORED_TYPES", "AgentSelection", "BoxMargins",
-           "DAIRV2XDataset", "DatasetFormatError", "OPV2VDataset", "RecordedDataset", "SequenceSelection", "dair_pairs",
+           "DAIRV2XDataset", "DatasetFormatError", "OPV2VDataset", "RecordedDataset", "SequenceSelection", "V2XRealDataset", "dair_pairs",
            "export_dair", "export_dataset", "export_opv2v", "label_of", "open_dataset"]
 
-FORMATS: tuple[str, ...] = ("opv2v", "v2xset", "opv2v-h", "dair", "hydra")
+FORMATS: tuple[str, ...] = ("opv2v", "v2xset", "opv2v-h", "v2xreal", "dair", "hydra")
 """Names :func:`open_dataset` takes: the OPV2V layout under its three names, DAIR-V2X-C, and
 hydra-env's own on-disk format (``DiskDataset``, written by ``write_dataset``)."""
 
@@ -46,6 +48,8 @@ def open_dataset(root: str | os.PathLike[str], format: str, split: str | None = 
     fmt = format.lower() if isinstance(format, str) else format
     if fmt in ("opv2v", "v2xset", "opv2v-h"):
         return OPV2VDataset(root, split, **options)
+    if fmt == "v2xreal":
+        return V2XRealDataset(root, split, **options)
     if fmt == "dair":
         dair_split = None if split in (None, "test") else split
         return DAIRV2XDataset(root, dair_split, **options)

@@ -4,7 +4,7 @@ hydra-env's three classes ``0 vehicle, 1 pedestrian, 2 truck`` (V2X-Real's super
 | hydra-env class | dataset types (case-insensitive) |
 | --- | --- |
 | vehicle (0) | Car, Vehicle, PoliceCar, LongVehicle, Sedan, SUV, Taxi |
-| pedestrian (1) | Pedestrian, Child, RoadWorker, Scooter, Bicycle, BicycleRider, Cyclist, Motorcycle, MotorcycleRider, Motorcyclist, Tricyclist, Barrowlist, Rider |
+| pedestrian (1) | Pedestrian, Child, RoadWorker, Scooter, ScooterRider, Bicycle, BicycleRider, Cyclist, Motorcycle, MotorcycleRider (and V2X-Real's MotorcyleRider), Motorcyclist, Tricyclist, Barrowlist, Rider |
 | truck (2) | Truck, Van, Bus, ConcreteTruck, TrashCan, FireTruck, Ambulance |
 | ignored | TrafficCone, Barrier, Dontcare, Unknown, Misc |
 
@@ -24,8 +24,8 @@ __all__ = ["CLASS_MAP", "EXPORT_TYPES", "IGNORED_TYPES", "UNLABELED_CLASS", "lab
 
 _GROUPS = {
     0: ("car", "vehicle", "policecar", "longvehicle", "sedan", "suv", "taxi"),
-    1: ("pedestrian", "child", "roadworker", "scooter", "bicycle", "bicyclerider", "cyclist", "motorcycle",
-        "motorcyclerider", "motorcyclist", "tricyclist", "barrowlist", "rider"),
+    1: ("pedestrian", "child", "roadworker", "scooter", "scooterrider", "bicycle", "bicyclerider", "cyclist", "motorcycle",
+        "motorcyclerider", "motorcylerider", "motorcyclist", "tricyclist", "barrowlist", "rider"),
     2: ("truck", "van", "bus", "concretetruck", "trashcan", "firetruck", "ambulance"),
 }
 

@@ -144,12 +144,29 @@ class OPV2VDataset(RecordedDataset):
         if not folders:
             raise DatasetFormatError(f"{self.split_dir}: no scenario folders (expected <scenario>/<agent id>/"
                                      "<frame>.yaml)", self.split_dir)
-        self.scenarios = tuple(self._index(p) for p in folders)
+        self.scenarios = tuple(sc for sc in (self._index(p) for p in folders) if sc is not None)
+        if not self.scenarios:
+            raise DatasetFormatError(f"{self.split_dir}: no scenario has agents to read ({self._no_agents_reason()})",
+                                     self.split_dir)
         self._init_source([len(s.frames) for s in self.scenarios], [s.name for s in self.scenarios], domains,
                           cache_frames)
 
+    cloud_suffix = ".pcd"
+    """File suffix of an agent's point cloud (V2X-Real: ``.bin``)."""
+
+    def _read_cloud(self, path: Path) -> PointCloudData:
+        """An agent's cloud file (a ``.pcd``; V2X-Real overrides)."""
+        return read_pcd(path)
+
+    def _agent_order(self, names: list[str], ext: Mapping[str, Any], path: Path) -> list[str]:
+        """The scenario's agent folders in order (the ones read; V2X-Real's modes keep some)."""
+        return self._order(names, ext, path, self.ego)
+
+    def _no_agents_reason(self) -> str:
+        return "every scenario was skipped"
+
     # -- index --------------------------------------------------------------------------------
-    def _index(self, path: Path) -> _Scenario:
+    def _index(self, path: Path) -> _Scenario | None:
         """Agents, their order and the common frame list of one scenario folder."""
         dirs = [p for p in path.iterdir() if p.is_dir() and not p.name.startswith(".")]
         bad = [p.name for p in dirs if not _AGENT_DIR.fullmatch(p.name)]
@@ -166,12 +183,15 @@ class OPV2VDataset(RecordedDataset):
         for d in dirs:
             names = {p.name for p in d.iterdir()}
             stems = _frame_stems(names, d)
-            missing = [s for s in stems if f"{s}.pcd" not in names]
+            cloud = self.cloud_suffix
+            missing = [s for s in stems if f"{s}{cloud}" not in names]
             if missing:
-                raise DatasetFormatError(f"{d / (missing[0] + '.pcd')}: point cloud file is missing (its yaml "
-                                         f"{missing[0]}.yaml exists)", d / (missing[0] + ".pcd"))
+                raise DatasetFormatError(f"{d / (missing[0] + cloud)}: point cloud file is missing (its yaml "
+                                         f"{missing[0]}.yaml exists)", d / (missing[0] + cloud))
             frames[d.name] = stems
-        order = self._order([d.name for d in dirs], ext, path, self.ego)
+        order = self._agent_order([d.name for d in dirs], ext, path)
+        if not order:
+            return None
         first = order[0]
         for name in order[1:]:
             a, b = set(frames[first]), set(frames[name])
@@ -257,7 +277,8 @@ class OPV2VDataset(RecordedDataset):
             ids = to_world(ids)
             for i, lbl, box in zip(ids.tolist(), labels.tolist(), boxes):
                 objects.setdefault(i, (lbl, box))
-            cloud = to_world.cloud(read_pcd(inside(self.root, rel / f"{stem}.pcd", "point cloud file")))
+            cloud = to_world.cloud(self._read_cloud(inside(self.root, rel / f"{stem}{self.cloud_suffix}",
+                                                           "point cloud file")))
             agents.append(AgentRecord(agent_id, agent_type, np.array([pose[0], pose[1], np.radians(pose[4])]),
                                       float(pose[2]), ground, opv2v_levelling(pose[3], pose[5]), cloud, ids))
         order = sorted(objects)
