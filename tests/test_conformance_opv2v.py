@@ -148,3 +148,22 @@ def test_our_reader_takes_opencoods_ego_rule_as_an_option() -> None:
     assert [theirs.truth(0, t).timestamp for t in range(2)] == pytest.approx([68 * 0.05, 70 * 0.05])
     with pytest.raises(ValueError, match="ego must be one of"):
         OPV2VDataset(root, ego="first")
+
+
+def test_the_hand_written_scenario_reads_at_its_stated_values() -> None:
+    """The V2XSet-style fixture: poses from ``lidar_pose`` (degrees), sensor heights ``lidar_pose z -
+    true_ego_pos z``, the box ``location + center`` with twice the half ``extent`` and ``angle``'s
+    yaw, intensities R / 255 of the Open3D 0.20 rgb."""
+    read = OPV2VDataset(DATA / "opv2v_two_rsus", domains=("d0",))
+    truth = read.truth(0, 1)  # frame 000070: every x one metre on
+    poses = {1045: (11.0, 5.0, 90.0), 641: (-19.0, 3.0, 0.0), -1: (1.0, 12.0, 180.0), -2: (31.0, -8.0, -90.0)}
+    for agent_id, pose in zip(truth.agent_ids.tolist(), truth.agent_poses):
+        x, y, yaw = poses[agent_id]
+        np.testing.assert_allclose(pose[:2], (x, y), atol=1e-9)
+        assert np.cos(pose[2] - np.radians(yaw)) == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(truth.agent_sensor_heights, [1.9, 1.8, 5.4, 4.9], atol=1e-9)
+    assert truth.object_ids.tolist() == [2210] and truth.object_labels.tolist() == [0]  # untyped: a vehicle
+    np.testing.assert_allclose(truth.object_boxes[0], [15.0, 5.0, 0.8, 4.4, 1.8, 1.6, np.radians(30.0)], atol=1e-9)
+    points = read.scan(0, 1, 0, "d0").points
+    np.testing.assert_allclose(points[:, 3], [128 / 255, 31 / 255], atol=1e-6)
+    np.testing.assert_array_equal(points[:, :3], [[5.0, 0.0, -1.5], [12.0, 3.0, -1.0]])

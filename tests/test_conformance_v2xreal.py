@@ -54,3 +54,16 @@ def test_v2x_real_errors(tmp_path: Path) -> None:
         read_bin(bad)
     with pytest.raises(DatasetFormatError, match="point cloud file is missing"):
         V2XRealDataset(ROOT, cloud="pcd")  # this sample ships .bin clouds only
+
+
+def test_bench_plays_a_v2x_real_folder(tmp_path: Path) -> None:
+    import json
+
+    from hydra_env.cli import main
+
+    assert main(["bench", "--data", str(ROOT), "--format", "v2xreal", "--preset", "latent", "--noise", "0",
+                 "--frames", "2", "--seeds", "1", "--workers", "1", "--bootstrap", "20", "--quiet",
+                 "--out", str(tmp_path / "o")]) == 0
+    summary = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert summary["data"] == [[str(ROOT.resolve()), "v2xreal", "test"]]
+    assert "sequence(s) of the recorded v2xreal dataset" in (tmp_path / "o" / "report.md").read_text()
