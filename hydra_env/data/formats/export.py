@@ -54,7 +54,7 @@ from hydra_env.data.formats.classes import EXPORT_TYPES
 from hydra_env.data.formats.dair import DAIR_SPLITS, INTENSITY_SCALE
 from hydra_env.data.formats.errors import DatasetFormatError
 from hydra_env.data.formats.geometry import boxes_to_corners, rot_z
-from hydra_env.data.formats.opv2v import EXTENSION_KEY, OPV2V_TICKS_PER_FRAME, PROTOCOL_FILE
+from hydra_env.data.formats.opv2v import EXTENSION_KEY, OPV2V_TICKS_PER_FRAME, PROTOCOL_FILE, IdMap
 from hydra_env.data.formats.pcd import encode_pcd
 from hydra_env.data.formats.views import dair_pairs
 from hydra_env.data.formats.yaml_io import dump_json, dump_yaml
@@ -297,7 +297,7 @@ def export_opv2v(source: FrameSource, out_dir: str | os.PathLike[str], split: st
             agents = opv2v_agents(truths, max_cav)
             if agents.left_out:
                 left_out[str(s)] = list(agents.left_out)
-            ids = _IdMap({w: f for f, w in agents.world_ids.items()})
+            ids = IdMap({w: f for f, w in agents.world_ids.items()})
             scenario = f"{split}/seq_{k:04d}"
             protocol = {"description": f"hydra-env export of sequence {s} ({domain} scans)",
                         EXTENSION_KEY: {"version": 2, "agent_order": list(agents.folders),
@@ -321,23 +321,8 @@ def export_opv2v(source: FrameSource, out_dir: str | os.PathLike[str], split: st
     return Path(out_dir)
 
 
-class _IdMap:
-    """World ids to exported ids: the agents' folder ids, every other id unchanged (vectorised)."""
-
-    def __init__(self, mapping: dict[int, int]) -> None:
-        self.keys = np.array(sorted(mapping), dtype=np.int64)
-        self.values = np.array([mapping[k] for k in sorted(mapping)], dtype=np.int64)
-
-    def __call__(self, ids: np.ndarray) -> np.ndarray:
-        ids = np.asarray(ids, dtype=np.int64)
-        if not len(self.keys) or not ids.size:
-            return ids.copy()
-        pos = np.clip(np.searchsorted(self.keys, ids), 0, len(self.keys) - 1)
-        return np.where(self.keys[pos] == ids, self.values[pos], ids)
-
-
 def _opv2v_record(truths: Sequence[Frame], t: int, a: int, scan_hit_ids: np.ndarray, dt: float,
-                  ids_out: _IdMap) -> dict[str, Any]:
+                  ids_out: IdMap) -> dict[str, Any]:
     truth = truths[t]
     pose = truth.agent_poses[a]
     seen = _hit_mask(truth, scan_hit_ids, int(truth.agent_ids[a]))

@@ -65,8 +65,8 @@ from hydra_env.data.formats.recorded import (ALL_DOMAINS, AgentRecord, BoxMargin
                                              assemble_frame, inside)
 from hydra_env.data.formats.yaml_io import load_yaml
 
-__all__ = ["EGO_RULES", "EXTENSION_KEY", "OPV2V_FRAME_DT", "OPV2V_SPLITS", "OPV2V_TICKS_PER_FRAME", "OPV2VDataset",
-           "PROTOCOL_FILE"]
+__all__ = ["EGO_RULES", "EXTENSION_KEY", "IdMap", "OPV2V_FRAME_DT", "OPV2V_SPLITS", "OPV2V_TICKS_PER_FRAME",
+           "OPV2VDataset", "PROTOCOL_FILE"]
 
 OPV2V_SPLITS = ("train", "validate", "test")
 PROTOCOL_FILE = "data_protocol.yaml"
@@ -263,7 +263,7 @@ class OPV2VDataset(RecordedDataset):
         stem = sc.frames[index]
         agents: list[AgentRecord] = []
         objects: dict[int, tuple[int, np.ndarray]] = {}
-        to_world = _IdRestore(dict(sc.world_ids))
+        to_world = IdMap(dict(sc.world_ids))
         for agent_id, agent_type, folder in zip(sc.agent_ids, sc.agent_types, sc.agent_dirs):
             rel = folder.relative_to(self.root)
             path = inside(self.root, rel / f"{stem}.yaml", "frame file")
@@ -294,15 +294,16 @@ class OPV2VDataset(RecordedDataset):
         return sc.agent_dirs[agent] / f"{sc.frames[index]}{suffix}"
 
 
-class _IdRestore:
-    """Exported ids back to world ids (an export's ``world_ids``; identity without), vectorised."""
+class IdMap:
+    """A vectorised id mapping (ids not in it kept): an export's world ids to folder ids, and back."""
 
     def __init__(self, mapping: dict[int, int]) -> None:
         self.keys = np.array(sorted(mapping), dtype=np.int64)
         self.values = np.array([mapping[k] for k in sorted(mapping)], dtype=np.int64)
 
     def __call__(self, ids: np.ndarray) -> np.ndarray:
-        if not len(self.keys) or not len(ids):
+        ids = np.asarray(ids, dtype=np.int64)
+        if not len(self.keys) or not ids.size:
             return ids
         pos = np.clip(np.searchsorted(self.keys, ids), 0, len(self.keys) - 1)
         return np.where(self.keys[pos] == ids, self.values[pos], ids)
