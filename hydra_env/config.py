@@ -125,8 +125,9 @@ class Attack:
 
     The PGD runs ``iterations`` signed-gradient steps of ``step_size`` inside an L-inf ball of
     ``eps`` (feature units; ROBOSAC: 0.5, 15 steps of 0.1). The default 5 steps keep an attacked
-    frame near 0.5 s on 2 cores (``docs/attacks.md``); each frame's attack is computed once per
-    frame and agent and cached like the honest message.
+    step under 1 s on 2 cores (0.63 s a cold step with one spoofer against 0.25 s attack-free,
+    ``docs/attacks.md``); each frame's attack is computed once per frame and agent and cached like
+    the honest message.
     """
 
     kind: str
@@ -395,6 +396,14 @@ class EnvConfig:
     samples per 0.5 m cell (:func:`hydra_env.collab.occupancy.free_space_conflicts`; 150 separates
     spoofed ghosts from honest boxes on held-out worlds, ``docs/attacks.md``): a box the ego saw
     through cannot be there. ``None`` (default): off, today's fusion."""
+    pose_check: float | None = None
+    """A defense beyond the paper (issue 31): before stage 1, the paper's AG-PGO without the prior
+    (the claimed accuracy is not trusted; :data:`hydra_env.env.suspicion.POSE_CHECK`'s wide first gate)
+    fits every routed collaborator's own boxes to the ego's; one it moves by more than this many
+    metres, or by more than twice this many degrees, is fused at the pose its boxes say instead of
+    the one it reports, with :data:`hydra_env.env.pipeline.REPOSED_STD` as its accuracy (a pose liar
+    keeps its map's gain; 1.5 separates the issue-31 liar from honest agents on held-out worlds,
+    ``docs/attacks.md``). ``None`` (default): off, today's fusion."""
     observe_route_bytes: bool = False
     """Whether each collaborator's observation adds ``route_bytes``, its message's size on each route
     (bytes, float64, action order), what a byte-aware router reads; needs ``link``. Default off, so
@@ -494,6 +503,9 @@ class EnvConfig:
         v = self.occupancy_filter
         check_field(v is None or (is_finite_real(v) and v > 0), "EnvConfig", "occupancy_filter", v,
                     "None or a number > 0 (ray passes per 0.5 m cell)")
+        v = self.pose_check
+        check_field(v is None or (is_finite_real(v) and 0 < v <= MAX_POS_STD), "EnvConfig", "pose_check", v,
+                    f"None or a number of metres in (0, {MAX_POS_STD:g}]")
 
     def _check_flags(self) -> None:
         for name in ("observe_features", "observe_route_bytes", "observe_ray_evidence", "agpgo_prior",

@@ -26,6 +26,8 @@ each defense's ROC; a DROP is the decision at its threshold.
   localisation error, DROPs it (a pose liar; a replayer, whose old boxes no longer fit).
   ``suspicion``: the larger of the shift / ``max_shift`` and the turn / ``max_turn`` (0 without
   enough matches to align).
+* :class:`AttackOracle` (``oracle_guard``): privileged, the bound of every DROP-based defense: HyDRA
+  with exactly the true attackers DROPped.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ from hydra_env.geometry.iou import bev_iou
 from policies.base import check_number
 from policies.hydra import HyDRA
 
-__all__ = ["POSE_CHECK", "Consensus", "OccupancyGuard", "PoseGuard", "SoftAPGuard", "box_set_jaccard", "free_space_score",
+__all__ = ["POSE_CHECK", "AttackOracle", "Consensus", "OccupancyGuard", "PoseGuard", "SoftAPGuard", "box_set_jaccard", "free_space_score",
            "pose_correction"]
 
 
@@ -191,3 +193,21 @@ class PoseGuard(HyDRA):
 
     def explain(self) -> dict[str, Any]:
         return {**super().explain(), "suspicion": dict(self._off)}
+
+
+class AttackOracle(HyDRA):
+    """Privileged, a bound and not a defense: HyDRA's routes with every true attacker DROPped (read
+    from the env's churn state, which no observation carries). What a perfect DROP-based detector
+    gets back: where it stays below the attack-free AP, the loss was the liar's honest contribution
+    (an H_P's intermediate gain), which no defense that refuses the liar's message can recover."""
+
+    name = "oracle_guard"
+
+    def reset(self, env: Any) -> None:
+        super().reset(env)
+        self._env = env.unwrapped
+
+    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
+        route = super().route(agent, observation)
+        stay = self._env.churn.live.get(agent)
+        return Route.DROP if stay is not None and stay.attack is not None else route

@@ -41,13 +41,15 @@ from hydra_env.env.slots import SlotAssigner
 from hydra_env.perception.zoo import ZooError, card_sha256, check_state_dict, read_bytes, write_atomic
 from policies.base import check_flag, describe_value
 
-__all__ = ["COMM_CHECKPOINT", "DEFAULT_CHECKPOINT", "PLAIN_ENV", "CommRouter", "LearnedRouter", "RouterCard", "RouterCheckpointError",
+__all__ = ["ATTACK_CHECKPOINT", "COMM_CHECKPOINT", "GuardRouter", "DEFAULT_CHECKPOINT", "PLAIN_ENV", "CommRouter", "LearnedRouter", "RouterCard", "RouterCheckpointError",
            "RouterCheckpointMissing", "RouterEnvMismatch", "build_policy", "env_signature", "load_checkpoint",
            "save_checkpoint"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-churn"
 """The shipped router: ``router-churn.safetensors`` + ``router-churn.json``."""
 COMM_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-comm"
+ATTACK_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-attack"
+"""The shipped router trained with liars in the arrival mix (issue 31; the ``"guard"`` view)."""
 """The shipped router under links that cost (issue 29): ``router-comm.safetensors`` + ``.json``."""
 
 PLAIN_ENV: dict[str, Any] = {"routes": len(Route), "feature_codecs": [], "observe_route_bytes": False, "link": None,
@@ -355,7 +357,10 @@ class LearnedRouter:
         return self.view.build(observations[EGO], collaborators, state)
 
     def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:  # noqa: ARG002
-        obs = self.observe(observations)
+        return self._act_on(self.observe(observations))
+
+    def _act_on(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
+        """The env actions of router observation ``obs`` (this frame's, built by :meth:`observe`)."""
         action, _ = self.policy.predict(obs, deterministic=self.deterministic)
         action = np.asarray(action).reshape(-1)
         state = self.assigner.state
@@ -382,3 +387,26 @@ class CommRouter(LearnedRouter):
 
     def __init__(self, path: str | Path | None = None, deterministic: bool = True) -> None:
         super().__init__(COMM_CHECKPOINT if path is None else path, deterministic)
+
+
+class GuardRouter(LearnedRouter):
+    """The shipped router trained with attackers (``policies/weights/router-attack``, issue 31): the
+    ``"guard"`` view (plays on an env with ``observe_ray_evidence``); ``explain()["suspicion"]`` is its
+    policy's probability of DROPping each collaborator, from which the bench draws its ROC."""
+
+    name = "learned_guard"
+
+    def __init__(self, path: str | Path | None = None, deterministic: bool = True) -> None:
+        super().__init__(ATTACK_CHECKPOINT if path is None else path, deterministic)
+
+    def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:
+        import torch
+
+        obs = self.observe(observations)
+        actions = self._act_on(obs)
+        tensor, _ = self.policy.obs_to_tensor(obs)
+        with torch.no_grad():
+            per_slot = self.policy.get_distribution(tensor).distribution[:self.slots]
+        drop = [float(d.probs[0, int(Route.DROP)]) for d in per_slot]
+        self._last["suspicion"] = {a: drop[i] for i, a in enumerate(self.assigner.state.occupants) if a is not None}
+        return actions

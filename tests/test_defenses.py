@@ -76,6 +76,20 @@ def test_detection_and_recovery_records_by_hand() -> None:
     assert (row["attacker_frames"], row["tpr"], row["honest_frames"], row["fpr"]) == (2, 0.5, 4, 0.25)
     assert row["auc"] == pytest.approx(6 / 8) and row["tpr_at_3"] == 0.5  # 3.0 above all 4 honest, 0.5 above 2
     assert detection_records([EpisodeResult(Job("latent", 0.0, 0, 2, ()), "guard", steps)]) == []
+    # The attack-free twin's agent-frames join the negatives: there the same agent "a", honest, scores 3.5,
+    # so 3.0 no longer clears every honest score (AUC (5 + 3) / 12) and nothing is caught at 3 % FPR.
+    twin = EpisodeResult(Job("attack", 0.0, 0, 2, (), tag="attack=none"), "guard",
+                         [step({"a": "DROP", "b": "LATE"}, {}, {"a": 3.5, "b": 0.0})])
+    rows = {r["attack"]: r for r in detection_records([EpisodeResult(job, "guard", steps), twin])}
+    assert rows["spoof"]["auc"] == pytest.approx(8 / 12) and rows["spoof"]["tpr_at_3"] == 0.0
+    assert (rows["spoof"]["tpr"], rows["spoof"]["fpr"]) == (0.5, 0.25)  # the DROP rates stay per job
+    assert rows["none"]["fpr"] == 0.5 and rows["none"]["attacker_frames"] == 0
+    fpr, tpr = roc(np.array([3.0, 0.5]), np.array([1.0, 2.0, 0.2, 0.1, 3.5, 0.0]))
+    from hydra_env.bench.attack_report import roc_curves as curves
+
+    got = curves([EpisodeResult(job, "guard", steps), twin])[(0.0, "spoof", "guard")]
+    np.testing.assert_array_equal(got[0], fpr)
+    np.testing.assert_array_equal(got[1], tpr)
 
     def table(ap: float):  # noqa: ANN202 - an APTable whose AP@0.5 total is ``ap``
         class T:
@@ -172,14 +186,15 @@ def test_attack_experiment_pairs_every_attack_with_its_attack_free_episode() -> 
 
     exp = EXPERIMENTS["attack"]
     jobs = sweep_jobs(exp)
-    assert len(jobs) == len(ATTACK_SETTINGS) * 2 * 3 == grid_jobs(exp.presets, exp.noises, 3, 1, exp.frames, 8)
+    assert len(jobs) == len(ATTACK_SETTINGS) * 2 * 5 == grid_jobs(exp.presets, exp.noises, 5, 1, exp.frames, 8)
     assert [j.tag for j in jobs[:6]] == [f"attack={k}" for k in ATTACK_SETTINGS]
     churns = [dict(j.overrides)["churn"] for j in jobs[:6]]
     assert all(s.attack is None for s in churns[0].initial)
     for kind, churn in zip(ATTACK_SETTINGS[1:], churns[1:]):
         assert [s.attack.kind if s.attack else None for s in churn.initial] == [kind, None, None]
         assert [s.model for s in churn.initial] == [s.model for s in churns[0].initial] and churn.shuffle_initial
-    assert {"softap_guard", "consensus", "occupancy_guard", "hydra"} <= set(exp.policies)
+    assert {"softap_guard", "consensus", "occupancy_guard", "pose_guard", "pose_repair", "learned_guard", "oracle_guard",
+            "hydra"} <= set(exp.policies)
 
 
 def test_free_space_conflicts_by_hand() -> None:
@@ -231,3 +246,45 @@ def test_occupancy_filter_removes_the_spoofed_ghost() -> None:
     assert kept == 1 and gone == 0 and n_on < n_off
     with pytest.raises(ValueError, match="EnvConfig.occupancy_filter"):
         make_config("latent", occupancy_filter=-1.0)
+
+
+def test_attack_oracle_drops_exactly_the_true_attacker() -> None:
+    from policies.defenses import AttackOracle
+    from policies.hydra import HyDRA
+
+    env = hydra_env.parallel_env("attack", dataset=WORLD, churn=attack_churn("pose"))
+    obs, infos = env.reset(seed=2)
+    oracle, hydra = AttackOracle(), HyDRA()
+    oracle.reset(env)
+    hydra.reset(env)
+    liar = next(a for a in env.agents if a != EGO and infos[a]["truth"]["attack"])
+    got, plain = oracle.act(obs, infos), hydra.act(obs, infos)
+    assert got[liar] == 0 and plain[liar] != 0
+    assert all(np.array_equal(got[a], plain[a]) for a in env.agents if a != liar)  # HyDRA's routes for the honest
+
+
+def test_pose_check_fuses_the_pose_liar_where_its_boxes_say() -> None:
+    """EnvConfig.pose_check: AG-PGO without the prior re-poses a collaborator whose boxes contradict
+    its report (the 2 m, 2 m, 5 deg liar), so its map is fused near its true pose; honest agents keep
+    their reports; off (None) is today's fusion; a bad value is refused naming the field."""
+    from hydra_env.geometry.transforms import se2_relative
+
+    def placements(check: float | None) -> tuple[dict, dict, str]:
+        env = hydra_env.parallel_env("attack", dataset=WORLD, churn=attack_churn("pose"), pose_check=check)
+        obs, infos = env.reset(seed=0)
+        liar = next(a for a in env.agents if a != EGO and infos[a]["truth"]["attack"])
+        frame = env._frame()
+        true = {a: se2_relative(frame.agent_poses[0], frame.agent_poses[env._agent_index(a, frame)])
+                for a in env.agents if a != EGO}
+        env.step({EGO: np.array([2, 0]), **{a: 2 for a in env.agents if a != EGO}})  # AG-PGO, all INTERMEDIATE
+        return {a: env.last.used[a] for a in true}, true, liar
+
+    used_off, true, liar = placements(None)
+    used_on, _, _ = placements(1.5)
+    err = lambda used, a: float(np.hypot(*(used[a][:2] - true[a][:2])))  # noqa: E731
+    assert err(used_off, liar) > 2.0 and err(used_on, liar) < 0.5  # the lie is undone
+    for a in true:
+        if a != liar:
+            np.testing.assert_array_equal(used_on[a], used_off[a])  # honest agents: untouched
+    with pytest.raises(ValueError, match="pose_check"):
+        make_config("attack", pose_check=-1.0)

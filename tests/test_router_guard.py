@@ -142,3 +142,31 @@ def test_train_router_takes_attacks_into_the_training_mix() -> None:
     assert dataclasses.replace(cfg, churn=plain.churn, observe_ray_evidence=False) == plain
     with pytest.raises(ValueError, match="kind"):
         _env_config(parse_args(["--attacks", "lie"]), 0.0)
+
+
+def test_guard_router_scores_its_drop_probability(tmp_path) -> None:  # noqa: ANN001
+    import hydra_env
+    from policies.learned_router import GuardRouter, RouterCard, build_policy, save_checkpoint
+
+    policy = build_policy(3, (8,), features="guard")
+    save_checkpoint(policy, RouterCard.new(3, (8,), False, {"command": "test"}, {}, features="guard"), tmp_path / "g")
+    router = GuardRouter(tmp_path / "g")
+    with pytest.raises(ValueError, match="features='guard' reads the ego's ray evidence"):
+        router.reset(hydra_env.parallel_env("attack", dataset=TINY))
+    env = hydra_env.parallel_env("attack", dataset=TINY, observe_ray_evidence=True)
+    obs, infos = env.reset(seed=0)
+    router.reset(env)
+    actions = router.act(obs, infos)
+    suspicion = router.explain()["suspicion"]
+    assert set(suspicion) == set(env.agents) - {"ego"} and all(0.0 < v < 1.0 for v in suspicion.values())
+    import torch
+
+    twin = GuardRouter(tmp_path / "g")  # a fresh router sees the frame as the first did
+    twin.reset(env)
+    view = twin.observe(obs)
+    with torch.no_grad():
+        dist = router.policy.get_distribution(router.policy.obs_to_tensor(view)[0]).distribution
+    slot = {a: i for i, a in enumerate(router.assigner.state.occupants) if a is not None}
+    for agent, p in suspicion.items():
+        assert p == pytest.approx(float(dist[slot[agent]].probs[0, 0]))
+        assert actions[agent] == int(dist[slot[agent]].probs[0].argmax())  # deterministic: the mode

@@ -7,7 +7,10 @@ agent honest). Per (noise, attack, policy):
   share of the attacker's agent-frames DROPped, ``fpr`` (``honest_dropped``) the share of honest
   agent-frames DROPped in the same jobs. A defense that scores agents (``explain()["suspicion"]``,
   kept as ``StepRecord.suspicion``) also gets its ROC: ``auc`` and ``tpr_at_3`` (TPR at 3 % FPR, the
-  operating point CAD reports 91.5 % at), from the same agent-frames.
+  operating point CAD reports 91.5 % at). Its negatives are the honest agent-frames of those jobs
+  *and* every agent-frame of their attack-free twins (same noise and policy): the attacker is the
+  same kind of agent in every episode, so without the twins a score that merely tells that agent
+  apart from the others (its honest Soft-AP, its distance) would pass for detecting the lie.
 * **Recovery.** ``lost`` = undefended AP@0.5 attack-free minus under attack (``reference``: HyDRA, the
   routing every defense builds on), ``recovered`` = (the policy's AP under attack minus the
   reference's) / ``lost``: 1.0 gets back everything the attack took.
@@ -63,11 +66,28 @@ def _tpr_at(pos: np.ndarray, neg: np.ndarray, fpr: float) -> float:
     return float(t[f <= fpr + 1e-12].max())
 
 
+def _suspicions(results: Sequence[EpisodeResult]) -> dict[tuple, tuple[list[float], list[float]]]:
+    """``(noise, attack, policy) -> (attacker scores, honest scores)`` of the scored policies: the
+    honest ones of the attacked jobs plus every one of the attack-free twins (module docstring)."""
+    scores: dict[tuple, tuple[list[float], list[float]]] = defaultdict(lambda: ([], []))
+    free: dict[tuple, list[float]] = defaultdict(list)
+    for r in results:
+        attack = attack_of(r.job.tag)
+        if attack is None:
+            continue
+        for s in r.steps:
+            for a, v in s.suspicion.items():
+                if attack == "none":
+                    free[(r.job.noise, r.policy)].append(float(v))
+                else:
+                    scores[(r.job.noise, attack, r.policy)][0 if a in s.attacks else 1].append(float(v))
+    return {k: (pos, [*neg, *free[(k[0], k[2])]]) for k, (pos, neg) in scores.items()}
+
+
 def detection_records(results: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
     """Per (noise, attack, policy) of the attack jobs: agent-frames, TPR and FPR of the DROPs, and
     where the policy scores suspicion, AUC and TPR at :data:`FPR_POINT` (module docstring)."""
     drops: dict[tuple, list[list[bool]]] = defaultdict(lambda: [[], []])  # [attacker, honest]
-    scores: dict[tuple, list[list[float]]] = defaultdict(lambda: [[], []])
     for r in results:
         attack = attack_of(r.job.tag)
         if attack is None:
@@ -75,10 +95,8 @@ def detection_records(results: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
         key = (r.job.noise, attack, r.policy)
         for s in r.steps:
             for a, route in s.routes.items():
-                lying = a in s.attacks
-                drops[key][0 if lying else 1].append(route == "DROP")
-                if a in s.suspicion:
-                    scores[key][0 if lying else 1].append(s.suspicion[a])
+                drops[key][0 if a in s.attacks else 1].append(route == "DROP")
+    scores = _suspicions(results)
     out = []
     for key in sorted(drops, key=str):
         (att, hon), (ps, ns) = drops[key], scores.get(key, ([], []))
@@ -115,13 +133,6 @@ def recovery_records(summary: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def roc_curves(results: Sequence[EpisodeResult]) -> dict[tuple, tuple[np.ndarray, np.ndarray]]:
-    """``(noise, attack, policy) -> (fpr, tpr)`` for every scored policy of the attack jobs."""
-    scores: dict[tuple, list[list[float]]] = defaultdict(lambda: [[], []])
-    for r in results:
-        attack = attack_of(r.job.tag)
-        if attack is None or attack == "none":
-            continue
-        for s in r.steps:
-            for a, v in s.suspicion.items():
-                scores[(r.job.noise, attack, r.policy)][0 if a in s.attacks else 1].append(v)
-    return {k: roc(p, n) for k, (p, n) in scores.items() if p and n}
+    """``(noise, attack, policy) -> (fpr, tpr)`` for every scored policy of the attack jobs (negatives
+    as :func:`detection_records`'s)."""
+    return {k: roc(p, n) for k, (p, n) in _suspicions(results).items() if p and n}

@@ -74,6 +74,9 @@ POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
     "consensus": ("policies.defenses:Consensus", {}),
     "occupancy_guard": ("policies.defenses:OccupancyGuard", {}),
     "pose_guard": ("policies.defenses:PoseGuard", {}),
+    "oracle_guard": ("policies.defenses:AttackOracle", {}),
+    "pose_repair": ("policies.hydra:HyDRA", {}),
+    "learned_guard": ("policies.learned_router:GuardRouter", {}),
     "occupancy_filter": ("policies.hydra:HyDRA", {}),
 }
 """Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells, and
@@ -89,7 +92,12 @@ and ``learned_codec`` / ``learned_codec_8`` (through ``learned@4`` / ``learned@8
 ``softap_guard``, ``consensus``, ``occupancy_guard`` and ``pose_guard`` are the defenses against lying
 collaborators (``policies/defenses.py``, ``--experiment attack``); ``occupancy_guard`` plays with the
 ego's ray evidence observed, ``occupancy_filter`` is HyDRA with the env's box-level occupancy filter
-on (``EnvConfig.occupancy_filter``; :data:`POLICY_ENVS`)."""
+on (``EnvConfig.occupancy_filter``; :data:`POLICY_ENVS`). ``oracle_guard`` is privileged like ``oracle``:
+HyDRA with the true attackers DROPped, the bound of every DROP-based defense. ``pose_repair`` is HyDRA
+with the env's pose check on (``EnvConfig.pose_check``: a collaborator whose boxes contradict its
+report is fused where they say). ``learned_guard`` is the
+PPO router trained with liars in the arrival mix (``policies/weights/router-attack``, the ``"guard"`` view
+with the ego's ray evidence)."""
 
 HEAL_ALIGNERS: tuple[str, ...] = ("heal-pp-d0-s7", "heal-pp-d1-s1", "heal-pp-d2-s2", "heal-second-d0-s3",
                                   "heal-voxelnet-d0-s4")
@@ -105,7 +113,9 @@ POLICY_ENVS: dict[str, dict[str, Any]] = {
     "hydra_heal": {"feature_aligners": HEAL_ALIGNERS},
     "e2e": {"ego_model": E2E_MODEL, "feature_aligners": E2E_ALIGNERS},
     "occupancy_guard": {"observe_ray_evidence": True},
+    "learned_guard": {"observe_ray_evidence": True},
     "occupancy_filter": {"occupancy_filter": 150.0},
+    "pose_repair": {"pose_check": 1.5},
 }
 """EnvConfig fields a built-in policy is played under (the bench builds one env per distinct set):
 ``heal`` is everyone INTERMEDIATE with HEAL's aligners, ``hydra_heal`` HyDRA's routing with them

@@ -31,7 +31,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -48,17 +48,22 @@ from hydra_env.core.ranges import in_range
 from hydra_env.data.frame import Frame
 from hydra_env.env.attacks import ActiveAttack
 from hydra_env.env.messages import Member, MessageCache
+from hydra_env.env.suspicion import checked_pose
 from hydra_env.env.types import EGO_INDEX, Alignment, Route
 from hydra_env.geometry.transforms import se2_compose, se2_relative
 
-__all__ = ["CORRECTION_FLOOR", "SMOOTHER_STD_FLOOR", "Correction", "FusionOutcome", "FusionPipeline", "FusionRequest",
-           "PhaseTimer", "PoseFilters", "Routed", "ego_alone", "fuse_members", "placement"]
+__all__ = ["CORRECTION_FLOOR", "REPOSED_STD", "SMOOTHER_STD_FLOOR", "Correction", "FusionOutcome", "FusionPipeline",
+           "FusionRequest", "PhaseTimer", "PoseFilters", "Routed", "ego_alone", "fuse_members", "placement"]
 
 CORRECTION_FLOOR = np.diag([1e-4, 1e-4, 1e-6])
 """m^2, m^2, rad^2 added to an aligner's covariance in the filter: a solved pose is never treated as exact."""
 
 SMOOTHER_STD_FLOOR = np.array([0.05, 0.05, np.deg2rad(0.05)])
 """m, m, rad: the floor of a report's std in the filter (an exact claim would freeze it)."""
+
+REPOSED_STD = np.array([0.2, 0.2, np.deg2rad(0.5)])
+"""Accuracy (x m, y m, yaw rad) given to a collaborator that ``EnvConfig.pose_check`` re-posed: its
+claimed one is not trusted, and AG-PGO's fit of some ten boxes is good to about this much."""
 
 Correction = tuple[np.ndarray, np.ndarray]
 """An aligner's corrected pose (ego frame) of one agent and its ``(3, 3)`` covariance."""
@@ -233,6 +238,9 @@ class FusionPipeline:
         """Fuse the frame of ``request`` (module docstring, steps 1-6), stepping ``filters``."""
         timer = PhaseTimer()
         inter, late = request.routed(Route.INTERMEDIATE), request.routed(Route.LATE)
+        if self.config.pose_check is not None and inter + late:
+            with timer.phase("pose_check"):
+                request = self._checked_poses(request, inter + late)
         corrections, iterations = self._align_before_stage1(request, inter, late, timer)
         placed = self._place(request, inter, corrections, filters)
         with timer.phase("stage1"):
@@ -269,6 +277,19 @@ class FusionPipeline:
                 res = self._align_to(anchors, request, inter)
                 return _corrections(inter, res), {"ag_pgo_intermediate": res.iterations}
         return {}, {}
+
+    def _checked_poses(self, request: FusionRequest, agents: list[str]) -> FusionRequest:
+        """``request`` with every collaborator whose boxes contradict its report by more than
+        ``pose_check`` (``EnvConfig.pose_check``) placed where its boxes say, at :data:`REPOSED_STD`."""
+        limit = float(self.config.pose_check)
+        anchors = ego_alone(self.messages, request.sequence, request.index, request.ego_domain)
+        agents_out = dict(request.agents)
+        for a in agents:
+            routed = request.agents[a]
+            checked = checked_pose(anchors, self._boxes(request, a), routed.reported)
+            if checked is not None and (checked[1] > limit or checked[2] > 2.0 * limit):
+                agents_out[a] = replace(routed, reported=checked[0], nominal_std=REPOSED_STD.copy())
+        return replace(request, agents=agents_out)
 
     def _own_boxes(self, request: FusionRequest, agents: list[str]) -> list[tuple[Detections, np.ndarray]]:
         """Each agent's own boxes (its frame) with its reported pose: what the aligners place."""

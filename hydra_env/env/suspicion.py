@@ -20,10 +20,11 @@ import numpy as np
 
 from hydra_env.collab.alignment import AGPGOConfig, ag_pgo
 from hydra_env.collab.occupancy import EVIDENCE_CELL, pass_density
+from hydra_env.core.detections import Detections
 from hydra_env.env.spaces import unpack_boxes, unpack_detections
 from hydra_env.geometry.transforms import se2_relative, transform_boxes
 
-__all__ = ["POSE_CHECK", "free_space_score", "pose_correction"]
+__all__ = ["POSE_CHECK", "checked_pose", "free_space_score", "pose_correction"]
 
 POSE_CHECK = AGPGOConfig(match_distance=6.0, rematch_distance=1.5, rounds=3)
 """AG-PGO for the check: a first gate wide enough for a lie of metres, then the fine rounds."""
@@ -46,14 +47,22 @@ def free_space_score(observation: Mapping[str, Any], ego_observation: Mapping[st
     return float(unhit.max()) if len(unhit) else 0.0
 
 
-def pose_correction(observation: Mapping[str, Any], ego_observation: Mapping[str, Any]) -> tuple[float, float] | None:
-    """``(metres, degrees)`` by which the paper's AG-PGO (no prior) moves a collaborator's reported pose
-    to fit its boxes to the ego's own; None when too few boxes match to align."""
-    own = unpack_detections("detections", observation)
-    anchors = unpack_detections("detections", ego_observation)
-    reported = np.asarray(observation["pose"], dtype=np.float64)
+def checked_pose(anchors: Detections, own: Detections, reported: np.ndarray) -> tuple[np.ndarray, float, float] | None:
+    """The pose at which the paper's AG-PGO (no prior, :data:`POSE_CHECK`) fits a collaborator's own
+    boxes ``own`` (its frame) to the ego-frame ``anchors``, starting from ``reported`` (ego frame),
+    and the shift (metres) and turn (degrees) from the report; None when too few boxes match."""
+    reported = np.asarray(reported, dtype=np.float64)
     res = ag_pgo(anchors, [(own, reported)], POSE_CHECK)
     if not bool(res.corrected[0]):
         return None
     d = se2_relative(reported, res.poses[0])
-    return float(np.hypot(d[0], d[1])), float(abs(np.rad2deg(d[2])))
+    return np.asarray(res.poses[0], dtype=np.float64), float(np.hypot(d[0], d[1])), float(abs(np.rad2deg(d[2])))
+
+
+def pose_correction(observation: Mapping[str, Any], ego_observation: Mapping[str, Any]) -> tuple[float, float] | None:
+    """``(metres, degrees)`` by which the paper's AG-PGO (no prior) moves a collaborator's reported pose
+    to fit its boxes to the ego's own (:func:`checked_pose` on the observations); None when too few
+    boxes match to align."""
+    checked = checked_pose(unpack_detections("detections", ego_observation), unpack_detections("detections", observation),
+                           np.asarray(observation["pose"], dtype=np.float64))
+    return None if checked is None else (checked[1], checked[2])
