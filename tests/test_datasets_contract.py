@@ -137,7 +137,7 @@ def test_class_map():
 
 
 def test_open_dataset_formats(tmp_path: Path):
-    assert FORMATS == ("opv2v", "v2xset", "opv2v-h", "dair", "hydra")
+    assert FORMATS == ("opv2v", "v2xset", "opv2v-h", "v2xreal", "dair", "hydra")
     with pytest.raises(ValueError, match="unknown dataset format 'kitti'"):
         open_dataset(tmp_path, "kitti")
     root = write_dataset(SyntheticDataset(DatasetConfig(num_sequences=1, num_frames=1)), tmp_path / "h",

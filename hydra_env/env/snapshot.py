@@ -120,10 +120,10 @@ PARTLY_CAPTURED: tuple[str, ...] = ("churn", "_act_spaces", "_obs_spaces")
 the spaces' generators (their definitions are shared)."""
 
 SHARED: tuple[str, ...] = ("config", "render_mode", "source", "messages", "ego_domain", "possible_agents",
-                           "global_state", "pipeline", "route_codecs", "_viewer")
+                           "global_state", "pipeline", "route_codecs", "_viewer", "_has_attackers")
 """Env attributes a snapshot shares: immutable during an episode (config, source, ids, the state
-layout, the stateless pipeline, the extra routes' codecs), a pure memo (the message cache) or not
-episode state (the viewer). A name here need not be on every version of the env."""
+layout, the stateless pipeline, the extra routes' codecs, whether the config has liars), a pure memo
+(the message cache) or not episode state (the viewer). A name here need not be on every version of the env."""
 
 CHURN_CAPTURED: tuple[str, ...] = ("live", "next_id", "failed_joins")
 """The churn's mutable state: live collaborators (deep-copied: their pose-noise generators) and counters."""
