@@ -31,9 +31,9 @@ def world() -> SyntheticDataset:
     return SyntheticDataset(WORLD)
 
 
-@pytest.fixture(scope="module", params=["binary", "ascii"])
-def export(request: pytest.FixtureRequest, world: SyntheticDataset, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_opv2v(world, tmp_path_factory.mktemp(request.param) / "x", progress=False, encoding=request.param)
+@pytest.fixture(scope="module")
+def export(world: SyntheticDataset, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return export_opv2v(world, tmp_path_factory.mktemp("binary") / "x", progress=False)
 
 
 def _lidar_pose(path: Path) -> list[float]:
@@ -76,13 +76,19 @@ def test_max_cav_none_writes_every_agent_and_still_gives_opencood_our_ego(world:
         export_opv2v(world, tmp_path / "bad", progress=False, max_cav=0)
 
 
-def test_opencood_reads_our_intensity_in_ascii_and_binary(world: SyntheticDataset, export: Path) -> None:
+@pytest.mark.parametrize("encoding", ["binary", "ascii"])
+def test_opencood_reads_our_intensity_in_ascii_and_binary(world: SyntheticDataset, tmp_path: Path,
+                                                          encoding: str) -> None:
     """Items 1 and 5: Open3D's legacy reader's red channel (what OpenCOOD takes as intensity) is our
     intensity to 8 bits, in ascii too (a TYPE F rgb printed 0.0000000000 there)."""
-    read = OPV2VDataset(export, domains=("d0",))
-    for agent in range(3):
+    from hydra_env.data.formats.views import AgentSelection
+
+    two = AgentSelection(world, [[0, 1]] * 2)  # the ego and one collaborator: ascii is slow to write
+    root = export_opv2v(two, tmp_path / "x", progress=False, encoding=encoding, sequences=[0])
+    read = OPV2VDataset(root, domains=("d0",))
+    for agent in range(2):
         path = read.frame_file(0, 1, agent, ".pcd")
-        intensity = world.scan(0, 1, agent, "d0").points[:, 3].astype(np.float64)
+        intensity = two.scan(0, 1, agent, "d0").points[:, 3].astype(np.float64)
         got = open3d_intensity(path)
         np.testing.assert_allclose(got, np.rint(np.clip(intensity, 0, 1) * 255) / 255, atol=1e-12)
         assert got.max() > 0.1

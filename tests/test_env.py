@@ -34,7 +34,12 @@ no second sequence, and the second replays the message cache; churn keeps SMALL'
 
 @pytest.mark.parametrize("preset", PRESETS)
 def test_parallel_api_test_passes(preset: str) -> None:
-    env = make(preset, pose_noise=0.2, max_agents=40, **({} if preset == "churn" else {"dataset": ONE_SEQUENCE}))
+    extra = {} if preset == "churn" else {"dataset": ONE_SEQUENCE}
+    if preset == "attack":  # a spoofer whose map PGD takes one step (the API, not the attack, is tested here)
+        from hydra_env.config import Attack
+
+        extra["attack"] = Attack("spoof", iterations=1)
+    env = make(preset, pose_noise=0.2, max_agents=40, **extra)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="No agents present but not all possible_agents")  # pool > used
         parallel_api_test(env, num_cycles=200)
