@@ -111,10 +111,12 @@ def copy_zoo(out: Path, models: tuple[str, ...], aligners: tuple[str, ...] = ())
 PERCEPTION_MEMO_MODULES = frozenset({
     "test_env", "test_pettingzoo", "test_no_aliasing", "test_links", "test_router_env", "test_oracle",
     "test_vector_env", "test_codec_routes", "test_parallel_vector", "test_sb3_vector",
+    "test_defenses", "test_attacks", "test_router_guard", "test_router_relative",
 })
 """Test modules whose envs share :class:`_PerceptionMemo` (their claims are about the env's API, seeding,
-copies, churn and batching, not about how a map is computed): they play the same small worlds with the
-same shipped models, and each fresh env recomputed every map. Modules that patch a model's code paths,
+copies, churn and batching, or about what defenses and routers decide from the maps, not about how a
+map is computed): they play the same small worlds with the same shipped models, and each fresh env
+recomputed every map. An attacked map is never a hit of its honest one (the key digests the input). Modules that patch a model's code paths,
 train, or compare a store or a device against a fresh computation are not in it.
 (test_validation_fuzz and the churn stress play worlds of their own: the memo's hashing only cost them.)"""
 
