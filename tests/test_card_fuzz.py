@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 from conftest import copy_zoo, set_path, tree_paths
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from hydra_env.perception import aligner_zoo, zoo
@@ -110,6 +110,7 @@ def test_aligner_options_build_quickly_or_are_refused(zoo_root: Path, options: d
 
 @FUZZ
 @given(path=st.sampled_from([p for p in ALIGNER_PATHS if p[-1] not in ("sha256",)]), value=HOSTILE)
+@example(path=("sender",), value="")  # found by CI: the refusal named no file
 def test_a_resigned_aligner_card_builds_as_it_says_or_is_refused(zoo_root: Path, path: tuple, value: Any) -> None:
     card_path = zoo_root / "aligners" / f"{ALIGNER}.json"
     original = (zoo.ZOO_DIR / "aligners" / f"{ALIGNER}.json").read_text()

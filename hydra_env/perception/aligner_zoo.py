@@ -152,7 +152,12 @@ def load_aligner(name: str, root: str | os.PathLike[str] | None = None) -> tuple
     weights against the card's digests, and the weights against the card's model."""
     weights_path, card_path = _paths(name, root)
     card = aligner_card(name, root)
-    models = {role: zoo.card(getattr(card, role), root) for role in ("sender", "receiver")}
+    models = {}
+    for role in ("sender", "receiver"):
+        try:
+            models[role] = zoo.card(getattr(card, role), root)
+        except zoo.ZooError as exc:  # a name that is no zoo model's, or a model card that is not there
+            raise zoo.ZooError(f"{card_path}: field {role!r} of aligner {name!r}: {exc}") from None
     for role, meta in models.items():
         model, digest = meta.info.name, meta.weights_sha256
         if digest != getattr(card, f"{role}_weights_sha256"):
