@@ -72,3 +72,76 @@ def test_a_wrong_detector_is_refused_naming_it(fault: str, message: str) -> None
     assert "\n" not in str(e.value)
     with pytest.raises(PluginError, match="has no encode"):
         check_detector(object(), "nothing")
+
+
+# -- plug-ins: found, trusted, built, checked (issue 33, item 2) ------------------------------------
+PLUGIN_SOURCE = '''
+from hydra_env.perception import zoo
+
+def good():
+    return zoo.load("pp-d0-s0")
+
+def coarse():
+    class Coarse:
+        def __init__(self):
+            self.inner = zoo.load("pp-d0-s0")
+            self.info = self.inner.info
+        def encode(self, points):
+            return self.inner.encode(points)[:, ::2, ::2]
+        def decode(self, features, score_threshold=0.1):
+            return self.inner.decode(features, score_threshold)
+    return Coarse()
+
+def fusion():
+    return zoo.load_collaborative("pp-d0-s0")
+
+IMPORTED = True
+'''
+
+
+@pytest.fixture()
+def plugin_module(tmp_path, monkeypatch):  # noqa: ANN001, ANN201
+    import sys
+
+    (tmp_path / "my_hydra_plugins.py").write_text(PLUGIN_SOURCE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    sys.modules.pop("my_hydra_plugins", None)
+    yield "my_hydra_plugins"
+    sys.modules.pop("my_hydra_plugins", None)
+
+
+def test_a_plugin_module_is_imported_only_when_allowed(plugin_module: str) -> None:
+    import sys
+
+    from hydra_env.perception.plugin_models import load_plugin
+
+    with pytest.raises(PluginError, match=r"^detector plug-in 'my_hydra_plugins:good': module 'my_hydra_plugins' is "
+                                          r"not allowed and was not imported"):
+        load_plugin("detector", f"{plugin_module}:good")
+    assert plugin_module not in sys.modules  # refused before any import
+    model = load_plugin("detector", f"{plugin_module}:good", allow_modules=(plugin_module,))
+    assert model.info.name == "pp-d0-s0"
+    with pytest.raises(PluginError, match=r"^detector plug-in 'my_hydra_plugins:coarse': encode\(points\) returned a "
+                                          r"map of shape \(64, 60, 60\)"):
+        load_plugin("detector", f"{plugin_module}:coarse", allow_modules=(plugin_module,))
+    with pytest.raises(PluginError, match="neither an installed entry point"):
+        load_plugin("detector", "not a target")
+    with pytest.raises(ValueError, match="plug-in kind must be one of"):
+        load_plugin("aligner", "x")
+
+
+def test_an_installed_entry_point_needs_no_allow_flag(plugin_module: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    from importlib.metadata import EntryPoint
+
+    import hydra_env.core.plugins as core_plugins
+    from hydra_env.perception.plugin_models import DETECTOR_GROUP, FUSION_GROUP, load_plugin, plugins
+
+    eps = [EntryPoint("mine", f"{plugin_module}:good", DETECTOR_GROUP),
+           EntryPoint("mpda", f"{plugin_module}:fusion", FUSION_GROUP)]
+    monkeypatch.setattr(core_plugins, "entry_points", lambda group: [e for e in eps if e.group == group])
+    assert plugins("detector") == {"mine": f"{plugin_module}:good"}
+    assert load_plugin("detector", "mine").info.name == "pp-d0-s0"
+    ego = zoo.load("pp-d0-s0").info
+    assert load_plugin("fusion operator", "mpda", ego=ego).info == ego
+    with pytest.raises(PluginError, match="fusion operator plug-in 'mpda': fuses maps of"):
+        load_plugin("fusion operator", "mpda", ego=replace(ego, name="thin", feature_channels=16))

@@ -38,8 +38,10 @@ import inspect
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 from typing import Any
+
+from hydra_env.core.plugins import TARGET, installed, trusted
+from hydra_env.core.plugins import check_allow_modules as _check_allow_modules
 
 __all__ = ["E2E_ALIGNERS", "E2E_MODEL", "ENTRY_POINT_GROUP", "FUSION_POLICY_MEMBERS", "HEAL_ALIGNERS",
            "MAX_POLICY_LENGTH", "POLICIES", "POLICY_ENVS", "PolicySpec", "parse_policies", "parse_policy",
@@ -133,8 +135,7 @@ FUSION_POLICY_MEMBERS: tuple[str, ...] = ("name", "reset", "act")
 (``hydra_env`` cannot import ``policies``, so the protocol is checked structurally)."""
 
 _SPEC = re.compile(r"^(?P<target>[\w.:]+?)(?:\((?P<args>.*)\))?$", re.DOTALL)
-_MODULE = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
-_TARGET = re.compile(r"(?P<module>[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*):(?P<attr>[A-Za-z_]\w*)")
+_TARGET = TARGET
 _MISSING = object()
 
 
@@ -148,7 +149,7 @@ def plugin_policies() -> dict[str, str]:
 
     Reads the installed packages' metadata only; nothing is imported.
     """
-    return {ep.name: f"{ep.module}:{ep.attr}" if ep.attr else ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    return installed(ENTRY_POINT_GROUP)
 
 
 def _allowed(what: str) -> str:
@@ -159,23 +160,10 @@ def _allowed(what: str) -> str:
             f"(Python: allow_modules=({what!r},)), the class implementing FusionPolicy")
 
 
-def _check_allow_modules(allow_modules: Iterable[str]) -> tuple[str, ...]:
-    """``allow_modules`` as a tuple of dotted module names (``ValueError`` naming a bad one)."""
-    if isinstance(allow_modules, str):
-        raise ValueError(f"allow_modules must be a sequence of module names, not the string {allow_modules!r}")
-    out = tuple(allow_modules)
-    for m in out:
-        if not isinstance(m, str) or _MODULE.fullmatch(m) is None:
-            raise ValueError(f"allow_modules entry {m!r} is not a dotted module name like 'mypkg.router'")
-    return out
-
-
 def _trusted(target: str, allow_modules: tuple[str, ...]) -> bool:
     """Whether ``target`` (``module:Class``) may be imported: a built-in or plugin policy's target,
-    or a module named exactly in ``allow_modules`` (a package's submodules must be named too)."""
-    if target in {t for t, _ in POLICIES.values()} or target in plugin_policies().values():
-        return True
-    return target.partition(":")[0] in allow_modules
+    or a module named exactly in ``allow_modules`` (:func:`hydra_env.core.plugins.trusted`)."""
+    return trusted(target, ENTRY_POINT_GROUP, allow_modules, (t for t, _ in POLICIES.values()))
 
 
 def _fusion_policy_gaps(cls: type) -> list[str]:
