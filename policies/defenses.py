@@ -139,60 +139,70 @@ class Consensus:
 
 
 
-class OccupancyGuard(HyDRA):
+class _ScoringGuard(HyDRA):
+    """HyDRA plus a per-collaborator suspicion scored against the ego's observation: a collaborator
+    whose :meth:`_score` passes :meth:`_drops` is DROPped; ``explain()["suspicion"]`` holds the scores."""
+
+    def __init__(self, tau: float, alignment: Alignment) -> None:
+        super().__init__(tau=tau, alignment=alignment)
+        self._ego: Mapping[str, Any] = {}
+        self._scores: dict[str, float] = {}
+
+    def _score(self, observation: Mapping[str, Any]) -> float:
+        raise NotImplementedError
+
+    def _drops(self, score: float) -> bool:
+        raise NotImplementedError
+
+    def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:
+        self._ego = observations[EGO]
+        self._scores = {}
+        return super().act(observations, infos)
+
+    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
+        route = super().route(agent, observation)
+        self._scores[agent] = score = self._score(observation)
+        return Route.DROP if self._drops(score) else route
+
+    def explain(self) -> dict[str, Any]:
+        return {**super().explain(), "suspicion": dict(self._scores)}
+
+
+class OccupancyGuard(_ScoringGuard):
     """HyDRA, DROPping a collaborator whose boxes stand where the ego's rays found free space."""
 
     name = "occupancy_guard"
 
     def __init__(self, threshold: float = 150.0, min_score: float = 0.3, tau: float = 0.2,
                  alignment: Alignment = Alignment.AG_PGO) -> None:
-        super().__init__(tau=tau, alignment=alignment)
+        super().__init__(tau, alignment)
         self.threshold = check_number("OccupancyGuard", "threshold", threshold, 0.0, 1e9, low_open=True)
         self.min_score = check_number("OccupancyGuard", "min_score", min_score, 0.0, 1.0)
-        self._free: dict[str, float] = {}
-        self._ego: Mapping[str, Any] = {}
 
-    def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:
-        self._ego = observations[EGO]
-        self._free = {}
-        return super().act(observations, infos)
+    def _score(self, observation: Mapping[str, Any]) -> float:
+        return free_space_score(observation, self._ego, self.min_score)
 
-    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
-        route = super().route(agent, observation)
-        score = free_space_score(observation, self._ego, self.min_score)
-        self._free[agent] = score
-        return Route.DROP if score >= self.threshold else route
-
-    def explain(self) -> dict[str, Any]:
-        return {**super().explain(), "suspicion": dict(self._free)}
+    def _drops(self, score: float) -> bool:
+        return score >= self.threshold
 
 
-class PoseGuard(HyDRA):
+class PoseGuard(_ScoringGuard):
     """HyDRA, DROPping a collaborator whose boxes say its reported pose is off (module docstring)."""
 
     name = "pose_guard"
 
     def __init__(self, max_shift: float = 1.5, max_turn: float = 3.0, tau: float = 0.2,
                  alignment: Alignment = Alignment.AG_PGO) -> None:
-        super().__init__(tau=tau, alignment=alignment)
+        super().__init__(tau, alignment)
         self.max_shift = check_number("PoseGuard", "max_shift", max_shift, 0.0, 1e6, low_open=True)
         self.max_turn = check_number("PoseGuard", "max_turn", max_turn, 0.0, 180.0, low_open=True)
-        self._ego: Mapping[str, Any] = {}
-        self._off: dict[str, float] = {}
 
-    def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:
-        self._ego = observations[EGO]
-        self._off = {}
-        return super().act(observations, infos)
-
-    def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
-        route = super().route(agent, observation)
+    def _score(self, observation: Mapping[str, Any]) -> float:
         c = pose_correction(observation, self._ego)
-        self._off[agent] = 0.0 if c is None else max(c[0] / self.max_shift, c[1] / self.max_turn)
-        return Route.DROP if self._off[agent] > 1.0 else route
+        return 0.0 if c is None else max(c[0] / self.max_shift, c[1] / self.max_turn)
 
-    def explain(self) -> dict[str, Any]:
-        return {**super().explain(), "suspicion": dict(self._off)}
+    def _drops(self, score: float) -> bool:
+        return score > 1.0
 
 
 class AttackOracle(HyDRA):

@@ -362,7 +362,10 @@ class LearnedRouter:
     def _act_on(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
         """The env actions of router observation ``obs`` (this frame's, built by :meth:`observe`)."""
         action, _ = self.policy.predict(obs, deterministic=self.deterministic)
-        action = np.asarray(action).reshape(-1)
+        return self._env_actions(np.asarray(action).reshape(-1))
+
+    def _env_actions(self, action: np.ndarray) -> dict[str, Any]:
+        """The env actions of the policy's ``action`` (route per slot, then the alignment)."""
         state = self.assigner.state
         actions: dict[str, Any] = {EGO: np.array([int(action[-1]), int(self.card.smoothing)], dtype=np.int64)}
         for i, agent in enumerate(state.occupants):
@@ -402,11 +405,11 @@ class GuardRouter(LearnedRouter):
     def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:
         import torch
 
-        obs = self.observe(observations)
-        actions = self._act_on(obs)
-        tensor, _ = self.policy.obs_to_tensor(obs)
-        with torch.no_grad():
-            per_slot = self.policy.get_distribution(tensor).distribution[:self.slots]
-        drop = [float(d.probs[0, int(Route.DROP)]) for d in per_slot]
+        tensor, _ = self.policy.obs_to_tensor(self.observe(observations))
+        with torch.no_grad():  # one forward pass gives the action and the DROP probabilities
+            dist = self.policy.get_distribution(tensor)
+            action = dist.get_actions(deterministic=self.deterministic)
+        actions = self._env_actions(action.cpu().numpy().reshape(-1))
+        drop = [float(d.probs[0, int(Route.DROP)]) for d in dist.distribution[:self.slots]]
         self._last["suspicion"] = {a: drop[i] for i, a in enumerate(self.assigner.state.occupants) if a is not None}
         return actions

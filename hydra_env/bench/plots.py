@@ -52,6 +52,18 @@ def write_plots(summary: dict[str, Any], results: Sequence[EpisodeResult], out: 
     return written
 
 
+def _panel_grid(n: int, max_cols: int, panel_inches: tuple[float, float]) -> tuple[Any, list[Any]]:
+    """A figure of ``n`` panels, at most ``max_cols`` a row, each ``panel_inches`` (w, h), and its axes."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    cols = min(n, max_cols)
+    rows = (n + cols - 1) // cols
+    fig = Figure(figsize=(panel_inches[0] * cols, panel_inches[1] * rows), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig, [fig.add_subplot(rows, cols, i + 1) for i in range(n)]
+
+
 def _comm_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001, ARG001
     """AP@0.5 against mean Mbit per frame (log scale), one panel per (preset, noise, link), a point
     per policy with its interval: the bytes-vs-AP trade-off of ``--experiment comm``."""
@@ -59,16 +71,9 @@ def _comm_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN001, ARG
     if not mbit:
         return None
     panels = sorted({k[:3] for k in mbit}, key=str)
-    cols = min(len(panels), 4)
-    rows = (len(panels) + cols - 1) // cols
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(4.2 * cols, 3.6 * rows), dpi=100)
-    FigureCanvasAgg(fig)
+    fig, axes = _panel_grid(len(panels), 4, (4.2, 3.6))
     policies = sorted({k[3] for k in mbit})
-    for i, panel in enumerate(panels):
-        ax = fig.add_subplot(rows, cols, i + 1)
+    for i, (panel, ax) in enumerate(zip(panels, axes)):
         for n, policy in enumerate(policies):
             key = (*panel, policy)
             if key in mbit:
@@ -95,16 +100,9 @@ def _attack_roc_plot(summary, results, out: Path) -> Path | None:  # noqa: ANN00
     if not curves:
         return None
     panels = sorted({k[:2] for k in curves}, key=str)
-    cols = min(len(panels), 5)
-    rows = (len(panels) + cols - 1) // cols
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(3.4 * cols, 3.2 * rows), dpi=100)
-    FigureCanvasAgg(fig)
+    fig, axes = _panel_grid(len(panels), 5, (3.4, 3.2))
     policies = sorted({k[2] for k in curves})
-    for i, panel in enumerate(panels):
-        ax = fig.add_subplot(rows, cols, i + 1)
+    for i, (panel, ax) in enumerate(zip(panels, axes)):
         for n, policy in enumerate(policies):
             if (*panel, policy) in curves:
                 fpr, tpr = curves[(*panel, policy)]

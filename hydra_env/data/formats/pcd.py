@@ -53,7 +53,7 @@ from hydra_env.core.files import UnsafeFileError, read_regular_file
 from hydra_env.data.formats.errors import DatasetFormatError
 
 __all__ = ["ENCODINGS", "HIT_ID_FIELD", "PCD_LZF_MAX_RATIO", "PCD_MAX_BYTES", "PCD_MAX_COUNT", "PCD_MAX_FIELDS",
-           "PCD_MAX_HEADER_BYTES", "PCD_MAX_POINTS", "PointCloudData", "encode_pcd", "read_pcd"]
+           "PCD_MAX_HEADER_BYTES", "PCD_MAX_POINTS", "PointCloudData", "encode_pcd", "read_cloud_file", "read_pcd"]
 
 HIT_ID_FIELD = "hit_id"
 """Name of the optional per-point hit id field (a hydra-env extension of both layouts)."""
@@ -298,18 +298,24 @@ def _decode_compressed(header: _Header, raw: bytes, path: str | os.PathLike[str]
 _DECODERS = {"ascii": _decode_ascii, "binary": _decode_binary, "binary_compressed": _decode_compressed}
 
 
-def read_pcd(path: str | os.PathLike[str]) -> PointCloudData:
-    """Read a ``.pcd`` file (module docstring); a missing, truncated or malformed file, one without
-    ``x y z``, one whose header and body disagree, or one that is not a regular file or is over
-    :data:`PCD_MAX_BYTES`, raises :class:`DatasetFormatError` naming it."""
+def read_cloud_file(path: str | os.PathLike[str], max_bytes: int, bound: str) -> bytes:
+    """The bytes of a point cloud file (``.pcd``, V2X-Real's ``.bin``): a regular file of at most
+    ``max_bytes`` (``bound`` names the limit), else a :class:`DatasetFormatError` naming it."""
     try:
-        raw = read_regular_file(path, "point cloud file", PCD_MAX_BYTES, "a .pcd file (pcd.PCD_MAX_BYTES)")
+        return read_regular_file(path, "point cloud file", max_bytes, bound)
     except FileNotFoundError:
         raise DatasetFormatError(f"{path}: point cloud file is missing", path) from None
     except UnsafeFileError as exc:
         raise DatasetFormatError(f"{path}: {exc.what} {exc.problem}", path) from exc
     except OSError as exc:
         raise DatasetFormatError(f"{path}: point cloud file cannot be read ({exc.strerror or exc})", path) from exc
+
+
+def read_pcd(path: str | os.PathLike[str]) -> PointCloudData:
+    """Read a ``.pcd`` file (module docstring); a missing, truncated or malformed file, one without
+    ``x y z``, one whose header and body disagree, or one that is not a regular file or is over
+    :data:`PCD_MAX_BYTES`, raises :class:`DatasetFormatError` naming it."""
+    raw = read_cloud_file(path, PCD_MAX_BYTES, "a .pcd file (pcd.PCD_MAX_BYTES)")
     header = _parse_header(raw, path)
     data = _DECODERS[header.encoding](header, raw, path)
     names = data.dtype.names or ()

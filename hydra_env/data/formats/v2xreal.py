@@ -32,10 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from hydra_env.core.files import UnsafeFileError, read_regular_file
 from hydra_env.data.formats.errors import DatasetFormatError
 from hydra_env.data.formats.opv2v import OPV2VDataset
-from hydra_env.data.formats.pcd import PCD_MAX_BYTES, PointCloudData, read_pcd
+from hydra_env.data.formats.pcd import PCD_MAX_BYTES, PointCloudData, read_cloud_file, read_pcd
 from hydra_env.data.formats.recorded import ALL_DOMAINS, BoxMargins
 
 __all__ = ["BIN_MAX_BYTES", "V2XREAL_FRAME_DT", "V2XREAL_MODES", "V2XRealDataset", "read_bin"]
@@ -55,12 +54,7 @@ def read_bin(path: str | os.PathLike[str], zero_intensity: bool = True) -> Point
     """A V2X-Real ``.bin`` cloud: float32 rows ``x y z intensity``, NaN rows dropped, the intensity
     zeroed unless ``zero_intensity=False``; a file that is not whole rows is a
     :class:`DatasetFormatError` naming it."""
-    try:
-        raw = read_regular_file(path, "point cloud file", BIN_MAX_BYTES, "a .bin file (v2xreal.BIN_MAX_BYTES)")
-    except FileNotFoundError:
-        raise DatasetFormatError(f"{path}: point cloud file is missing", path) from None
-    except UnsafeFileError as exc:
-        raise DatasetFormatError(f"{path}: {exc.what} {exc.problem}", path) from exc
+    raw = read_cloud_file(path, BIN_MAX_BYTES, "a .bin file (v2xreal.BIN_MAX_BYTES)")
     if len(raw) % 16:
         raise DatasetFormatError(f"{path}: a .bin cloud is rows of 4 float32 (16 bytes); got {len(raw)} bytes", path)
     points = np.frombuffer(raw, dtype="<f4").reshape(-1, 4).astype(np.float32)
