@@ -23,6 +23,7 @@ from hydra_env.comm.link import GilbertElliott, LinkConfig
 from hydra_env.core.checks import check_field, is_finite_real, is_int, is_real, show
 from hydra_env.core.classes import CLASS_NAMES
 from hydra_env.core.names import MERGE_OPERATORS, is_device_name, is_model_name
+from hydra_env.core.plugins import check_allow_modules, is_plugin_model, is_plugin_target
 from hydra_env.data.synthetic import DatasetConfig
 
 __all__ = ["ATTACKER_MODEL", "ATTACK_KINDS", "AgentSpec", "Attack", "ChurnConfig", "attack_churn", "with_attackers", "EnvConfig", "GilbertElliott", "LinkConfig", "MAX_AGENTS", "MAX_ARRIVAL_RATE", "MAX_BOXES", "MAX_POS_STD",
@@ -175,10 +176,13 @@ class Attack:
 
 @dataclass(frozen=True)
 class AgentSpec:
-    """One kind of collaborator: its detector (a zoo name), sensor domain, pose noise, mix weight."""
+    """One kind of collaborator: its detector (a zoo name or a plug-in), sensor domain, pose noise, mix weight."""
 
     model: str
-    """The agent's detector: a zoo model name (e.g. ``"pp-d1-s1"``; no path separators, no ``..``)."""
+    """The agent's detector: a zoo model name (e.g. ``"pp-d1-s1"``; no path separators, no ``..``), or
+    ``"plugin:NAME"``, a detector plug-in (``docs/plugins.md``: NAME an entry point of group
+    ``hydra_env.detectors``, or ``module:factory`` of a module in ``EnvConfig.allow_modules``), loaded
+    and checked when the env is built."""
     domain: str | None = None
     """Sensor domain of the agent's scans (a registered domain the dataset scans); ``None`` (default):
     the model's training domain."""
@@ -194,9 +198,8 @@ class AgentSpec:
     """How agents of this kind lie (:class:`Attack`); ``None`` (default): honest."""
 
     def __post_init__(self) -> None:
-        is_zoo_name = is_model_name(self.model)
-        check_field(is_zoo_name, "AgentSpec", "model", self.model,
-                    "a zoo model name (letters, digits, '.', '_', '-'; no path separators or '..')")
+        check_field(is_model_name(self.model) or is_plugin_model(self.model), "AgentSpec", "model", self.model,
+                    "a zoo model name (letters, digits, '.', '_', '-'; no path separators or '..') or 'plugin:NAME'")
         if self.domain is not None:
             from hydra_env.world.domains import DOMAINS
 
@@ -411,6 +414,16 @@ class EnvConfig:
     comm_cost: float = 0.0
     """Lambda, the reward's price per Mbit (10^6 bits) the ego receives: reward = AP - lambda x Mbit,
     a finite number >= 0; above 0 it needs ``link`` (only a link counts bytes). Default 0."""
+    fusion_operator: str | None = None
+    """The ego's stage-1 fusion as a plug-in (issue 33, ``docs/plugins.md``): the name of an entry point
+    of group ``hydra_env.fusion``, or ``module:factory`` of a module in :attr:`allow_modules`. It fuses
+    the ego's map with the INTERMEDIATE members' maps (adapted to the ego's grid) into stage-1 boxes,
+    and is checked against ``ego_model``'s card when the env is built; local decodings (the domain
+    classifier's B_pred) stay the ego model's. ``None`` (default): the ego model's own fusion net."""
+    allow_modules: tuple[str, ...] = ()
+    """Modules whose ``module:factory`` plug-ins (``fusion_operator``, ``AgentSpec.model`` of
+    ``"plugin:module:factory"``) may be imported (``--allow-module``); an installed entry point needs
+    none. Default ``()``: entry points only (``docs/trust.md``)."""
 
     def __post_init__(self) -> None:
         self._check_parts()
@@ -429,6 +442,14 @@ class EnvConfig:
         check_field(is_model_name(self.ego_model), c,
                     "ego_model", self.ego_model, "a zoo model name")
         check_field(is_device_name(self.device), c, "device", self.device, "'cpu', 'cuda' or 'cuda:N'")
+        check_field(self.fusion_operator is None or is_plugin_target(self.fusion_operator), c, "fusion_operator",
+                    self.fusion_operator, "None, an entry point name of group 'hydra_env.fusion' or module:factory")
+        check_field(isinstance(self.allow_modules, tuple), c, "allow_modules", self.allow_modules,
+                    "a tuple of dotted module names")
+        try:
+            check_allow_modules(self.allow_modules)
+        except ValueError as exc:
+            raise ValueError(f"EnvConfig.allow_modules: {exc}") from None
         check_field(self.message_store is None or (isinstance(self.message_store, (str, os.PathLike))
                                                    and str(self.message_store) != ""), c, "message_store",
                     self.message_store, "a folder path (str or PathLike) or None")

@@ -35,7 +35,8 @@ from pathlib import Path
 
 from hydra_env.bench.jobs import BENCH_DATA_SEED, Job, world_seeds
 from hydra_env.bench.policy_strings import PolicySpec, parse_policies
-from hydra_env.bench.sweep import ATTACK_SETTINGS, HOMOGENEOUS_COUNTS, ChurnSetting, LinkSetting, Sweep, check_grid, load_sweep
+from hydra_env.bench.sweep import (ATTACK_SETTINGS, COLLABORATOR_PRESETS, FUSION_DEFAULT, HOMOGENEOUS_COUNTS, ChurnSetting,
+                                    LinkSetting, Sweep, check_grid, load_sweep)
 
 __all__ = ["EXPERIMENTS", "Experiment", "SWEEPS_DIR", "build_jobs", "sweep_jobs"]
 
@@ -64,25 +65,32 @@ def sweep_jobs(sweep: Sweep, allow_modules: Sequence[str] = ()) -> list[Job]:
     from ``allow_modules``."""
     return build_jobs(sweep.presets, sweep.policies, sweep.noises, sweep.seeds, sweep.frames,
                       max_collaborators=sweep.max_collaborators, worlds=sweep.worlds, first_world=sweep.first_world,
-                      allow_modules=(*sweep.allow_modules, *allow_modules), churn=sweep.churn, links=sweep.links)
+                      allow_modules=(*sweep.allow_modules, *allow_modules), churn=sweep.churn, links=sweep.links,
+                      fusion=sweep.fusion, collaborators=sweep.collaborators)
 
 
 def build_jobs(presets: Sequence[str], policies: Sequence[str], noises: Sequence[float], seeds: int,
                frames: int | Sequence[int], max_collaborators: int = 8, worlds: int = 1,
                first_world: int = BENCH_DATA_SEED, allow_modules: Sequence[str] = (),
-               churn: Sequence[ChurnSetting] = (), links: Sequence[LinkSetting] = ()) -> list[Job]:
+               churn: Sequence[ChurnSetting] = (), links: Sequence[LinkSetting] = (), fusion: Sequence[str] = (),
+               collaborators: Sequence[str] = ()) -> list[Job]:
     """Jobs of every (preset, noise, world, seed, frames): ``worlds`` world seeds (:func:`world_seeds`,
     ``ValueError`` on a reserved seed) x ``seeds`` sequences each; preset ``scalability`` expands to
     1..max_collaborators H_P agents, preset ``churn`` to one job per ``churn`` setting (tag
     ``churn=NAME``) when given. Several ``frames`` values tag each job ``frames=N``; each of
     ``links`` repeats every job under its link (tag ``link=NAME``, :meth:`LinkSetting.overrides`).
-    ``allow_modules``: modules whose ``module:Class`` policies may be imported
-    (:func:`~hydra_env.bench.policy_strings.parse_policy`). Before anything is built, the grid's
+    ``collaborators`` replaces the ``arch`` / ``latent`` episodes' collaborators (tag ``kinds=...``);
+    each of ``fusion`` repeats every job with that stage-1 fusion operator (tag ``fusion=NAME``,
+    ``EnvConfig.fusion_operator``; :data:`~hydra_env.bench.sweep.FUSION_DEFAULT` the ego model's own).
+    ``allow_modules``: modules whose ``module:Class`` policies and ``module:factory`` plug-ins may be
+    imported (:func:`~hydra_env.bench.policy_strings.parse_policy`; a job naming a plug-in gets them as
+    ``EnvConfig.allow_modules``). Before anything is built, the grid's
     sizes are checked against their bounds (:func:`~hydra_env.bench.sweep.check_grid`) and the
     policies parsed, each name once (:func:`~hydra_env.bench.policy_strings.parse_policies`);
     ``ValueError`` naming the field otherwise."""
     lengths = tuple(frames) if isinstance(frames, Sequence) else (frames,)
-    check_grid(presets, policies, noises, worlds, seeds, lengths, max_collaborators, first_world, churn, links)
+    check_grid(presets, policies, noises, worlds, seeds, lengths, max_collaborators, first_world, churn, links, fusion,
+               collaborators)
     specs: tuple[PolicySpec, ...] = parse_policies(policies, allow_modules)
     jobs = []
     for preset in presets:
@@ -92,8 +100,49 @@ def build_jobs(presets: Sequence[str], policies: Sequence[str], noises: Sequence
                     for n in lengths:
                         setting = _setting_jobs(preset, float(noise), world, seed, n, specs, max_collaborators, churn)
                         setting = [_tagged(j, f"frames={n}") if len(lengths) > 1 else j for j in setting]
+                        if collaborators:
+                            setting = [_with_collaborators(j, collaborators) for j in setting]
+                        if fusion:
+                            setting = [_fused(j, f) for j in setting for f in fusion]
                         jobs.extend(_linked(setting, links) if links else setting)
-    return jobs
+    return [_allowed(j, tuple(allow_modules)) for j in jobs] if allow_modules else jobs
+
+
+def _with_collaborators(job: Job, kinds: Sequence[str]) -> Job:
+    """An ``arch`` / ``latent`` episode's job with ``kinds`` as its collaborators (joining in that order,
+    at the job's pose noise), tagged ``kinds=...``; any other job as it is."""
+    from dataclasses import replace
+
+    from hydra_env.config import AgentSpec, ChurnConfig, PoseNoise
+
+    if job.preset not in COLLABORATOR_PRESETS or any(k == "churn" for k, _ in job.overrides):
+        return job  # heldout, homogeneous and scalability set their own agents
+    churn = ChurnConfig(initial=tuple(AgentSpec(m) for m in kinds), leave_out_of_range=False,
+                        pose_noise=PoseNoise.sigma(job.noise))
+    return _tagged(replace(job, overrides=(*job.overrides, ("churn", churn))), f"kinds={','.join(kinds)}")
+
+
+def _fused(job: Job, operator: str) -> Job:
+    """``job`` with the ego's stage-1 fusion ``operator`` (:data:`FUSION_DEFAULT`: its own), tagged."""
+    from dataclasses import replace
+
+    chosen = None if operator == FUSION_DEFAULT else operator
+    return _tagged(replace(job, overrides=(*job.overrides, ("fusion_operator", chosen))), f"fusion={operator}")
+
+
+def _allowed(job: Job, allow_modules: tuple[str, ...]) -> Job:
+    """``job`` with ``EnvConfig.allow_modules`` set when it names a plug-in (fusion operator or detector),
+    so that its ``module:factory`` plug-ins load; a job naming none stays as it was (its results' key too)."""
+    from dataclasses import replace
+
+    from hydra_env.core.plugins import is_plugin_model
+
+    values = dict(job.overrides)
+    churn = values.get("churn")
+    kinds = () if churn is None else (*churn.initial, *churn.mix)
+    if values.get("fusion_operator") is None and not any(is_plugin_model(s.model) for s in kinds):
+        return job
+    return replace(job, overrides=(*job.overrides, ("allow_modules", allow_modules)))
 
 
 def _linked(jobs: Sequence[Job], links: Sequence[LinkSetting]) -> list[Job]:

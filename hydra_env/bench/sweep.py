@@ -19,6 +19,11 @@ preset), every episode played by every policy. Example::
     arrival_rate = 0.6                       # any of: arrival_rate, mean_lifetime ("none" or > 0),
     mean_lifetime = 4.0                      # leave_out_of_range, mix / initial (zoo model names)
 
+    fusion = ["default", "mpda"]              # the ego's stage-1 fusion: its own ("default") or plug-ins
+                                             # (EnvConfig.fusion_operator); each a grid value, tag fusion=NAME
+    collaborators = ["plugin:tiny-pp", "pp-d1-s1", "pp-d0-s7"]   # the latent / arch presets' collaborators
+                                             # (zoo names or detector plug-ins), tag kinds=...
+
     [[links]]                                # link settings (EnvConfig.link); each a grid value of every preset
     name = "100ms"                           # the tables' tag link=NAME
     async_mode = "real"                      # any of LINK_FIELDS (hydra_env.comm.link.LinkConfig's)
@@ -68,10 +73,11 @@ from hydra_env.core.checks import is_int, is_real
 from hydra_env.core.files import UnsafeFileError, read_regular_file
 from hydra_env.data.synthetic import MAX_FRAMES
 
-__all__ = ["ATTACK_SETTINGS", "CHURN_FIELDS", "HOMOGENEOUS_COUNTS", "LINK_CODECS", "LINK_FIELDS", "MAX_AXIS_VALUES",
-           "MAX_COLLABORATORS", "MAX_FIRST_WORLD", "MAX_FRAMES", "MAX_JOBS", "MAX_KEY_PARTS", "MAX_SEEDS",
+__all__ = ["ATTACK_SETTINGS", "CHURN_FIELDS", "COLLABORATOR_PRESETS", "FUSION_DEFAULT", "HOMOGENEOUS_COUNTS",
+           "LINK_CODECS", "LINK_FIELDS", "MAX_AXIS_VALUES", "MAX_COLLABORATORS", "MAX_FIRST_WORLD", "MAX_FRAMES", "MAX_JOBS", "MAX_KEY_PARTS", "MAX_SEEDS",
            "MAX_SWEEP_BYTES", "MAX_TOML_DEPTH", "MAX_WORLDS", "SWEEP_PRESETS", "ChurnSetting", "LinkSetting",
-           "Sweep", "SweepError", "bound_error", "check_grid", "grid_jobs", "load_sweep", "parse_sweep"]
+           "Sweep", "SweepError", "bound_error", "check_grid", "grid_jobs", "load_sweep", "parse_sweep",
+           "plugin_axes_error"]
 
 ATTACK_SETTINGS: tuple[str, ...] = ("none", "spoof", "remove", "perturb", "pose", "replay")
 """The ``attack`` preset's jobs per episode: attack-free first (the same agents and join order, all
@@ -89,6 +95,12 @@ LINK_FIELDS = ("bandwidth_mbps", "async_mode", "async_overhead_ms", "backbone_de
 
 LINK_CODECS = ("fp16", "int8", "sparse", "sparse@0.1")
 """The codec routes (``EnvConfig.feature_codecs``) every job of a link setting offers its policies."""
+
+FUSION_DEFAULT = "default"
+"""The ``fusion`` axis's name for the ego model's own fusion net (``EnvConfig.fusion_operator=None``)."""
+
+COLLABORATOR_PRESETS = ("arch", "latent")
+"""Presets whose fixed collaborators ``collaborators`` (``--collaborators``) replaces."""
 
 HOMOGENEOUS_COUNTS = (1, 2, 3)
 """Collaborator counts of the ``homogeneous`` setting (ego + k H_P, the paper's training range)."""
@@ -163,24 +175,54 @@ def _number(value: Any) -> float | None:
 
 
 def grid_jobs(presets: Sequence[str], noises: Sequence[Any], worlds: int, seeds: int, frames: Sequence[int],
-              max_collaborators: int, churn: Sequence[Any] = (), links: Sequence[Any] = ()) -> int:
+              max_collaborators: int, churn: Sequence[Any] = (), links: Sequence[Any] = (),
+              fusion: Sequence[Any] = ()) -> int:
     """How many jobs the grid expands to (:func:`hydra_env.bench.experiments.build_jobs`), counted
     from its sizes alone: ``scalability`` is ``max_collaborators`` jobs per episode, ``homogeneous``
-    one per :data:`HOMOGENEOUS_COUNTS`, ``churn`` one per churn setting; each link setting repeats all."""
+    one per :data:`HOMOGENEOUS_COUNTS`, ``churn`` one per churn setting; each link setting and each
+    fusion operator repeats all."""
     per_episode = sum(max_collaborators if p == "scalability" else len(HOMOGENEOUS_COUNTS) if p == "homogeneous"
                       else max(1, len(churn)) if p == "churn" else len(ATTACK_SETTINGS) if p == "attack" else 1
                       for p in presets)
-    return per_episode * len(noises) * worlds * seeds * len(frames) * max(1, len(links))
+    return per_episode * len(noises) * worlds * seeds * len(frames) * max(1, len(links)) * max(1, len(fusion))
+
+
+def plugin_axes_error(presets: Sequence[str], fusion: Sequence[Any], collaborators: Sequence[Any]) -> str | None:
+    """Why the plug-in axes are not valid (``fusion``: distinct :data:`FUSION_DEFAULT` or plug-in names;
+    ``collaborators``: 1 to :data:`MAX_COLLABORATORS` zoo names or ``"plugin:NAME"``, for a grid with a
+    preset of :data:`COLLABORATOR_PRESETS`); None when they are. Names only: nothing is imported."""
+    from hydra_env.core.names import is_model_name
+    from hydra_env.core.plugins import is_plugin_model, is_plugin_target
+
+    for v in fusion:
+        if not (v == FUSION_DEFAULT or is_plugin_target(v)):
+            return (f"fusion = {_show(v)}: each value must be {FUSION_DEFAULT!r} (the ego model's own fusion) or a "
+                    "fusion-operator plug-in (an entry point name of group 'hydra_env.fusion', or module:factory)")
+    if len(set(fusion)) < len(fusion):
+        return f"fusion = {_show(list(fusion))}: duplicate values (each grid value once)"
+    if collaborators:
+        if len(collaborators) > MAX_COLLABORATORS:
+            return (f"collaborators has {len(collaborators)} values: at most {MAX_COLLABORATORS} (the bound "
+                    "hydra_env.bench.sweep.MAX_COLLABORATORS)")
+        for v in collaborators:
+            if not (is_model_name(v) or is_plugin_model(v)):
+                return (f"collaborators = {_show(v)}: each value must be a zoo model name or 'plugin:NAME' (a detector "
+                        "plug-in)")
+        if not set(presets) & set(COLLABORATOR_PRESETS):
+            return (f"collaborators = {_show(list(collaborators))}: they replace the collaborators of the presets "
+                    f"{list(COLLABORATOR_PRESETS)}; add one of them to presets")
+    return None
 
 
 def check_grid(presets: Sequence[str], policies: Sequence[str], noises: Sequence[Any], worlds: Any, seeds: Any,
                frames: Sequence[Any], max_collaborators: Any, first_world: Any, churn: Sequence[Any] = (),
-               links: Sequence[Any] = ()) -> None:
+               links: Sequence[Any] = (), fusion: Sequence[Any] = (), collaborators: Sequence[Any] = ()) -> None:
     """``ValueError`` (``KEY = VALUE: rule``, naming the bound) unless every size of a grid is within
     its bound: each list at most :data:`MAX_AXIS_VALUES` values, the integers of :func:`bound_error`,
-    and at most :data:`MAX_JOBS` jobs. Only sizes are read: call it before building anything."""
+    and at most :data:`MAX_JOBS` jobs; and the plug-in axes are valid names (:func:`plugin_axes_error`).
+    Only sizes and names are read: call it before building anything."""
     for key, values in (("presets", presets), ("policies", policies), ("noises", noises), ("frames", frames),
-                        ("churn", churn), ("links", links)):
+                        ("churn", churn), ("links", links), ("fusion", fusion)):
         if len(values) > MAX_AXIS_VALUES:
             raise ValueError(f"{key} has {len(values)} values: at most {MAX_AXIS_VALUES} (the bound "
                              "hydra_env.bench.sweep.MAX_AXIS_VALUES)")
@@ -189,7 +231,10 @@ def check_grid(presets: Sequence[str], policies: Sequence[str], noises: Sequence
         error = bound_error(key, value)
         if error is not None:
             raise ValueError(f"{key} = {_show(value)}: {error}")
-    jobs = grid_jobs(presets, noises, worlds, seeds, frames, max_collaborators, churn, links)
+    error = plugin_axes_error(presets, fusion, collaborators)
+    if error is not None:
+        raise ValueError(error)
+    jobs = grid_jobs(presets, noises, worlds, seeds, frames, max_collaborators, churn, links, fusion)
     if jobs > MAX_JOBS:
         raise ValueError(f"presets x noises x worlds x seeds x frames = {jobs} jobs (worlds = {worlds}, seeds = "
                          f"{seeds}): at most {MAX_JOBS} (the bound hydra_env.bench.sweep.MAX_JOBS); split the sweep")
@@ -248,6 +293,12 @@ class Sweep:
     max_collaborators: int = 8
     churn: tuple[ChurnSetting, ...] = ()
     links: tuple[LinkSetting, ...] = ()
+    fusion: tuple[str, ...] = ()
+    """The ego's stage-1 fusion operators, a grid axis (tag ``fusion=NAME``): :data:`FUSION_DEFAULT` or a
+    plug-in's name (``EnvConfig.fusion_operator``); ``()`` (default): the ego model's own, untagged."""
+    collaborators: tuple[str, ...] = ()
+    """The collaborators of every ``arch`` / ``latent`` episode, in join order (zoo names or
+    ``"plugin:NAME"``; tag ``kinds=...``); ``()`` (default): the presets' own."""
     allow_modules: tuple[str, ...] = ()
     """Modules whose ``module:Class`` policies may be imported: the caller's (``--allow-module``,
     ``load_sweep(path, allow_modules=...)``), never the file's."""
@@ -369,6 +420,18 @@ class _Checker:
             raise self.fail(f"{key}.name", names, f"{what} setting names must be unique")
         return tuple(out)
 
+    def collaborators(self, value: Any) -> tuple[str, ...]:
+        """The ``collaborators`` list: non-empty strings, a kind may repeat (two agents of one kind)."""
+        if not isinstance(value, list) or not value:
+            raise self.fail("collaborators", value, "must be a non-empty list of zoo model names or 'plugin:NAME'")
+        if len(value) > MAX_COLLABORATORS:
+            raise self.fail("collaborators", f"<{len(value)} values>", f"at most {MAX_COLLABORATORS} (the bound "
+                            "hydra_env.bench.sweep.MAX_COLLABORATORS)")
+        for v in value:
+            if not isinstance(v, str) or not v.strip():
+                raise self.fail("collaborators", v, "each value must be a non-empty string")
+        return tuple(value)
+
     def links(self, value: Any) -> tuple[LinkSetting, ...]:
         """The ``[[links]]`` tables: values of :data:`LINK_FIELDS` typed strictly (``async_mode`` a
         string, ``receive_budget_bytes`` an int, the rest finite numbers), each a valid ``LinkConfig``."""
@@ -429,8 +492,11 @@ def _parse_sweep(data: Mapping[str, Any], source: str, name: str, allow: tuple[s
         raise SweepError(f"{source}: worlds = {worlds}, first_world = {first}: {exc}") from None
     churn = check.churn(values["churn"], presets) if "churn" in values else ()
     links = check.links(values["links"]) if "links" in values else ()
+    fusion = check.strings("fusion", values["fusion"]) if "fusion" in values else ()
+    collaborators = check.collaborators(values["collaborators"]) if "collaborators" in values else ()
     try:
-        check_grid(presets, policies, noises, worlds, seeds, frames, max_collaborators, first, churn, links)
+        check_grid(presets, policies, noises, worlds, seeds, frames, max_collaborators, first, churn, links, fusion,
+                   collaborators)
     except ValueError as exc:
         raise SweepError(f"{source}: {exc}") from None
     try:
@@ -439,7 +505,8 @@ def _parse_sweep(data: Mapping[str, Any], source: str, name: str, allow: tuple[s
         raise SweepError(f"{source}: policies: {exc}".replace("\n", " ")) from None
     return Sweep(name=values.get("name", name), presets=presets, policies=policies, noises=noises, worlds=worlds,
                  seeds=seeds, frames=frames, description=values.get("description", ""), first_world=first,
-                 max_collaborators=max_collaborators, churn=churn, links=links, allow_modules=allow)
+                 max_collaborators=max_collaborators, churn=churn, links=links, fusion=fusion,
+                 collaborators=collaborators, allow_modules=allow)
 
 
 _STRUCTURE = re.compile(r"[\[\]{}=,.\n\"'#]")

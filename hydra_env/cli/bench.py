@@ -78,7 +78,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                   noises=args.noise if args.noise is not None else base.noises,
                   seeds=args.seeds or base.seeds, frames=(args.frames,) if args.frames else base.frames,
                   worlds=args.worlds or base.worlds,
-                  first_world=args.first_world if args.first_world is not None else base.first_world)
+                  first_world=args.first_world if args.first_world is not None else base.first_world,
+                  fusion=args.fusion if args.fusion is not None else base.fusion,
+                  collaborators=args.collaborators if args.collaborators is not None else base.collaborators)
     runner.world_seeds(exp.worlds, exp.first_world)  # a clear error before any work
     if args.data is not None:
         exp, data = _recorded_sweep(exp, args)
@@ -100,6 +102,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
           + " x "
           f"{'/'.join(map(str, exp.frames))} frames) on {args.workers} worker(s), {engine.name} engine"
           + (f" at {args.address}" if args.address else ""))
+    for line in _plugin_lines(exp):
+        print(line)
     t0 = time.time()
     bar = tqdm(total=len(jobs), desc="jobs", unit="job", disable=args.quiet)  # ETA in jobs
     sweep_run = {}
@@ -123,6 +127,21 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"jobs: {len(run.ran)} run, {len(run.reused)} reused; {run.cost_summary()}")
     print(f"wrote {args.out}/results.json, results.csv, report.md, plots and jobs/ in {time.time() - t0:.0f} s")
     return 0
+
+
+def _plugin_lines(exp) -> list[str]:  # noqa: ANN001 - a Sweep
+    """What the run's plug-ins are, one line each (the installed entry point's target, or the module
+    named): what the tables' ``fusion=`` and ``kinds=`` tags stand for."""
+    from hydra_env.core.plugins import is_plugin_model, plugin_target
+    from hydra_env.perception.plugin_models import plugins
+
+    out = []
+    named = [("fusion operator", f) for f in exp.fusion if f != "default"]
+    named += [("detector", plugin_target(m)) for m in dict.fromkeys(exp.collaborators) if is_plugin_model(m)]
+    for kind, name in named:
+        target = plugins(kind).get(name, name)
+        out.append(f"plug-in {kind} {name!r}: {target}")
+    return out
 
 
 def _recorded_sweep(exp, args: argparse.Namespace):  # noqa: ANN001, ANN202
@@ -190,8 +209,17 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                             "entry point of group hydra_env.policies), NAME(k=v) or module:Class(k=v) of a module "
                             "given with --allow-module " + _experiment_default("policies", limit=1))
     bench.add_argument("--allow-module", action="append", default=[], metavar="MODULE",
-                       help="allow --policies module:Class(...) from MODULE (exact dotted name; repeatable); no "
-                            "other module is imported, and Class must implement FusionPolicy")
+                       help="allow --policies module:Class(...), --fusion and --collaborators plugin:module:factory "
+                            "from MODULE (exact dotted name; repeatable); no other module is imported, and Class "
+                            "must implement FusionPolicy")
+    bench.add_argument("--fusion", type=_csv(str), default=None, metavar="NAME[,NAME]",
+                       help="the ego's stage-1 fusion operators, a grid axis (tag fusion=NAME): 'default' (the ego "
+                            "model's own fusion net) or a fusion-operator plug-in, an entry point of group "
+                            "hydra_env.fusion (docs/plugins.md) (default: the sweep's, none for the built-in ones)")
+    bench.add_argument("--collaborators", type=_csv(str), default=None, metavar="MODEL[,MODEL]",
+                       help="the collaborators of every arch / latent episode, in join order: zoo model names or "
+                            "plugin:NAME detector plug-ins of group hydra_env.detectors (tag kinds=...; default: "
+                            "the presets' own)")
     bench.add_argument("--noise", type=_csv(float), default=None,
                        help="comma-separated pose noise sigmas, e.g. 0,0.4 " + _experiment_default("noises"))
     bench.add_argument("--first-world", type=_grid_int("first_world"), default=None,

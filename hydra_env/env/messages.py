@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from typing import Any
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -49,7 +49,9 @@ from hydra_env.env.message_store import MessageStore, StoreFingerprint, source_f
 from hydra_env.env.types import EGO_INDEX, Message
 from hydra_env.perception import zoo
 from hydra_env.perception.adapt import adapt_to
-from hydra_env.perception.detector import Detector
+from hydra_env.core.plugins import is_plugin_model, plugin_target
+from hydra_env.perception.plugin_models import load_plugin
+from hydra_env.perception.protocols import DetectorModel, FusionOperator
 from hydra_env.perception.device import check_on_device, resolve_device
 from hydra_env.perception.grid import base_frame_points, crop_to_range
 from hydra_env.perception.types import ModelInfo
@@ -95,19 +97,33 @@ class MessageCache:
     instead of adapted; an aligner with its own encoder encodes the agent's scan itself. ``store``: a
     message store folder read before computing (module docstring); ``MessageStoreMismatch`` if it
     was built for other settings, ``MessageStoreError`` if it is no store or is corrupt.
+
+    Plug-ins (``docs/plugins.md``): a model ``"plugin:NAME"`` is a detector plug-in, loaded on first
+    use under the trust rules (``allow_modules``: the modules whose ``module:factory`` may be
+    imported) and checked against its protocol; a store never holds its messages (it has no zoo
+    card), so they are always computed. ``fusion_operator`` names a fusion-operator plug-in that
+    runs stage 1 (:attr:`fuser`) instead of the ego model's own fusion net, checked against the
+    ego's card on construction; local decodings stay the ego model's.
     """
 
     def __init__(self, source: FrameSource, ego_model: str = "pp-d0-s0", cache_entries: int = 4096,
                  zoo_dir: str | None = None, score_threshold: float = 0.1, cache_mb: float | None = 1024.0,
                  heap_slack: int | None = HEAP_SLACK, aligners: Sequence[str] = (), store: str | None = None,
-                 device: str = "cpu", products: MessageCache | None = None) -> None:
+                 device: str = "cpu", products: MessageCache | None = None, fusion_operator: str | None = None,
+                 allow_modules: Sequence[str] = ()) -> None:
         self.source = source
         self.zoo_dir = zoo_dir
         self.score_threshold = score_threshold
         self.device = resolve_device(device)  # refuses a CUDA device torch cannot use, before any model loads
         self.collaborative = zoo.load_collaborative(ego_model, zoo_dir).to(self.device)
         self.ego_info: ModelInfo = self.collaborative.info
-        self._models: dict[str, Detector] = {ego_model: self.collaborative.detector}
+        self._models: dict[str, DetectorModel] = {ego_model: self.collaborative.detector}
+        self.allow_modules = tuple(allow_modules)  # modules whose module:factory plug-ins may be imported
+        self.fusion_name = fusion_operator
+        self.fuser: FusionOperator = self.collaborative  # stage 1 (pipeline.fuse_members): the ego's net or a plug-in
+        if fusion_operator is not None:
+            self.fuser = load_plugin("fusion operator", fusion_operator, self.allow_modules, ego=self.ego_info,
+                                     device=str(self.device))
         self.aligner_names = tuple(aligners)
         self.aligners = {k: a.to(self.device) for k, a in _load_aligners(aligners, ego_model, zoo_dir).items()}
         self.store_path = store  # a message store (EnvConfig.message_store): read before computing
@@ -149,8 +165,11 @@ class MessageCache:
     def settings(self) -> dict[str, Any]:
         """What this cache computes from beside its frame source (:func:`message_cache_settings` of the
         config that would build it): envs whose configs give the same settings may share it."""
-        return {"ego_model": self.ego_info.name, "zoo_dir": self.zoo_dir, "score_threshold": self.score_threshold,
-                "feature_aligners": self.aligner_names, "message_store": self.store_path, "device": str(self.device)}
+        out = {"ego_model": self.ego_info.name, "zoo_dir": self.zoo_dir, "score_threshold": self.score_threshold,
+               "feature_aligners": self.aligner_names, "message_store": self.store_path, "device": str(self.device)}
+        if self.fusion_name is not None:  # only then: today's settings keep their keys
+            out["fusion_operator"] = self.fusion_name
+        return out
 
     def _stored(self, kind: str, sequence: int, index: int, *key: Any) -> Any:
         """The store's ``kind`` product (``hit_counts``, ``message``, ``local_decoding``, ``confidence``)
@@ -167,15 +186,29 @@ class MessageCache:
         self.heap_trimmer.check(self.cache.stats.nbytes + self.stage1_cache.stats.nbytes)
 
     # -- models -----------------------------------------------------------------------------
-    def model(self, name: str) -> Detector:
-        """The zoo detector ``name`` (loaded once)."""
+    def model(self, name: str) -> DetectorModel:
+        """The detector ``name``: a zoo model, or a plug-in ``"plugin:NAME"`` (loaded once, each)."""
         if name not in self._models:
-            check_on_device(self.model_info(name).arch, name, self.device)
-            self._models[name] = zoo.load(name, self.zoo_dir).to(self.device)
+            if is_plugin_model(name):
+                self._load_plugin(name)
+            else:
+                check_on_device(self.model_info(name).arch, name, self.device)
+                self._models[name] = zoo.load(name, self.zoo_dir).to(self.device)
         return self._models[name]
 
+    def _load_plugin(self, name: str) -> None:
+        """Import (under the trust rules), build and check the detector plug-in ``name``; its card is
+        kept under the env's name for it, so that messages, kinds and stores name it as the config does."""
+        model = load_plugin("detector", plugin_target(name), self.allow_modules, device=str(self.device))
+        self._infos[name] = replace(model.info, name=name)
+        self._models[name] = model
+
     def model_info(self, name: str) -> ModelInfo:
-        """Metadata of zoo model ``name`` (from its card: the weights need not be loaded)."""
+        """Metadata of detector ``name``: a zoo model's from its card (the weights need not be loaded), a
+        plug-in's from the plug-in (which loads it: :meth:`model`)."""
+        if is_plugin_model(name):
+            self.model(name)
+            return self._infos[name]
         if name in self._models:
             return self._models[name].info
         if name not in self._infos:
@@ -231,7 +264,7 @@ class MessageCache:
         def compute() -> Message:
             det = self.model(model)
             features = det.encode(self.points(sequence, index, agent_index, domain))
-            return Message(features, det.decode(features, self.score_threshold), det.info)
+            return Message(features, det.decode(features, self.score_threshold), self.model_info(model))
 
         stored = self._stored("message", sequence, index, agent_index, model, domain)
         if stored is not None:
@@ -286,19 +319,27 @@ class MessageCache:
         """``(H, W)``: the sender's own head's confidence on its map (what a sparse codec thresholds)."""
         if attack is not None:
             return self.cache.get(("confidence", sequence, index, agent_index, model, domain, attack),
-                                  lambda: self.model(model).confidence(
+                                  lambda: self._confidence_of(model)(
                                       self.message(sequence, index, agent_index, model, domain, attack=attack).features))
         if self._shares_message(model):
             return self.products.confidence(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
 
         def compute() -> np.ndarray:
             msg = self.message(sequence, index, agent_index, model, domain)
-            return self.model(model).confidence(msg.features)
+            return self._confidence_of(model)(msg.features)
 
         stored = self._stored("confidence", sequence, index, agent_index, model, domain)
         if stored is not None:
             return stored
         return self.cache.get(("confidence", sequence, index, agent_index, model, domain), compute)
+
+    def _confidence_of(self, model: str) -> Callable[[torch.Tensor], np.ndarray]:
+        """``model``'s confidence map (what a sparse codec thresholds): a plug-in without one is refused."""
+        det = self.model(model)
+        if not callable(getattr(det, "confidence", None)):
+            raise ValueError(f"detector plug-in {model!r} has no confidence(map), which a sparse feature codec needs "
+                             "(EnvConfig.feature_codecs; docs/plugins.md)")
+        return det.confidence
 
     @torch.no_grad()
     def sent(self, sequence: int, index: int, agent_index: int, model: str, domain: str,
@@ -421,9 +462,12 @@ class MessageCache:
 def message_cache_settings(config: Any) -> dict[str, Any]:
     """The settings of the ``MessageCache`` an env of ``config`` (an ``EnvConfig``) builds, as
     :attr:`MessageCache.settings` names them: the one list of what a shared cache must match."""
-    return {"ego_model": config.ego_model, "zoo_dir": config.zoo_dir, "score_threshold": config.score_threshold,
-            "feature_aligners": tuple(config.feature_aligners), "message_store": config.message_store,
-            "device": config.device}
+    out = {"ego_model": config.ego_model, "zoo_dir": config.zoo_dir, "score_threshold": config.score_threshold,
+           "feature_aligners": tuple(config.feature_aligners), "message_store": config.message_store,
+           "device": config.device}
+    if config.fusion_operator is not None:
+        out["fusion_operator"] = config.fusion_operator
+    return out
 
 
 def cache_for_config(config: Any, source: FrameSource, products: MessageCache | None = None) -> MessageCache:
@@ -431,7 +475,8 @@ def cache_for_config(config: Any, source: FrameSource, products: MessageCache | 
     ``source``; ``products``: a cache that serves its scans and messages (class docstring)."""
     return MessageCache(source, config.ego_model, config.cache_entries, config.zoo_dir, config.score_threshold,
                         config.cache_mb, aligners=config.feature_aligners, store=config.message_store,
-                        device=config.device, products=products)
+                        device=config.device, products=products, fusion_operator=config.fusion_operator,
+                        allow_modules=config.allow_modules)
 
 
 def serves_products(products: MessageCache, config: Any, source: FrameSource) -> bool:
@@ -440,6 +485,7 @@ def serves_products(products: MessageCache, config: Any, source: FrameSource) ->
     return (products.products is None and products.source is source and products.zoo_dir == config.zoo_dir
             and products.score_threshold == config.score_threshold and products.store_path == config.message_store
             and str(products.device) == str(resolve_device(config.device))
+            and products.allow_modules == tuple(config.allow_modules)
             and zoo.card(config.ego_model, config.zoo_dir).info.feature_grid == products.ego_info.feature_grid)
 
 
@@ -452,7 +498,8 @@ def _check_products(cache: MessageCache, products: MessageCache) -> None:
     pairs = {"source": (cache.source is products.source, True), "zoo_dir": (cache.zoo_dir, products.zoo_dir),
              "score_threshold": (cache.score_threshold, products.score_threshold),
              "crop grid": (cache.ego_info.feature_grid, products.ego_info.feature_grid),
-             "device": (str(cache.device), str(products.device)), "message_store": (cache.store_path, products.store_path)}
+             "device": (str(cache.device), str(products.device)), "message_store": (cache.store_path, products.store_path),
+             "allow_modules": (cache.allow_modules, products.allow_modules)}
     for name, (mine, theirs) in pairs.items():
         if mine != theirs:
             detail = "another frame source object" if name == "source" else f"{theirs!r}, this cache {mine!r}"

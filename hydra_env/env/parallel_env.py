@@ -131,6 +131,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from hydra_env.comm.codecs import Codec, Dense, codec_from_spec
+from hydra_env.core.plugins import is_plugin_model
 from hydra_env.config import EnvConfig
 from hydra_env.core.checks import is_int, seed_error
 from hydra_env.core.detections import Detections
@@ -213,6 +214,12 @@ class HydraParallelEnv(ParallelEnv):
         if self.config.feature_aligners and any(c.needs_confidence for c in self.route_codecs):
             raise ValueError(f"EnvConfig.feature_codecs {self.config.feature_codecs}: a sparse codec picks cells by the "
                              "sender's own head on its own grid, which an aligned sender (feature_aligners) does not send")
+        if any(c.needs_confidence for c in self.route_codecs):  # a sparse codec thresholds the sender's confidence
+            for spec in (*self.config.churn.initial, *self.config.churn.mix):
+                if is_plugin_model(spec.model) and not callable(getattr(self.messages.model(spec.model), "confidence", None)):
+                    raise ValueError(f"EnvConfig.feature_codecs {self.config.feature_codecs}: a sparse codec picks cells "
+                                     f"by the sender's confidence, but detector plug-in {spec.model!r} has no "
+                                     "confidence(map) (docs/plugins.md)")
         n_routes = len(Route) + len(self.route_codecs)
         pool = [f"cav_{i:03d}" for i in range(self.config.max_agents)]
         self.possible_agents = [EGO, *pool]
@@ -261,7 +268,8 @@ class HydraParallelEnv(ParallelEnv):
                     how = "its AgentSpec.domain" if spec.domain else "its model's default domain"
                     needs.append((f"{where} {spec.model!r} ({how})", domain))
         for spec in (*churn.initial, *churn.mix):  # a CPU-only model is refused now, not when it first joins
-            check_on_device(self.messages.model_info(spec.model).arch, spec.model, self.messages.device)
+            if not is_plugin_model(spec.model):  # a plug-in's maps were checked on the env's device as it loaded
+                check_on_device(self.messages.model_info(spec.model).arch, spec.model, self.messages.device)
         self._has_attackers = any(spec.attack is not None for spec in (*churn.initial, *churn.mix))
         for where, specs in (("churn.initial", churn.initial), ("churn.mix", churn.mix)):
             for spec in specs:  # a map attack needs a sent map: an aligner that encodes the scan itself has none

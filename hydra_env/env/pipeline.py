@@ -10,8 +10,9 @@ routed collaborator's message key, reported pose and nominal accuracy) and calls
    filter (:class:`PoseFilters`) steps with its report and correction, then :func:`placement`
    picks the pose its map is warped with;
 3. **stage 1** (:meth:`FusionPipeline._stage1`): the ego's map fused with the INTERMEDIATE maps
-   (:meth:`CollaborativeModel.fuse <hydra_env.perception.collaborative.CollaborativeModel.fuse>`,
-   cached on the exact poses by the message cache), plus their own boxes for
+   (:meth:`CollaborativeModel.fuse <hydra_env.perception.collaborative.CollaborativeModel.fuse>`, or
+   the ``EnvConfig.fusion_operator`` plug-in's ``fuse``; cached on the exact poses by the message
+   cache), plus their own boxes for
    ``stage1_box_classes`` (:func:`hydra_env.collab.late.with_member_boxes`); the ego's own detector
    when nobody is INTERMEDIATE (:func:`ego_alone`);
 4. **AG-PGO of the LATE agents** against stage 1's boxes, held fixed (the paper's anchors);
@@ -219,7 +220,7 @@ def fuse_members(messages: MessageCache, sequence: int, index: int, domain: str,
         ego_features = messages.ego_message(sequence, index, domain).features
         maps = [messages.adapted(sequence, i, a, m, d, c, attack=x)
                 for i, (a, m, d), c, x in zip(frames, members, through, lies)]
-        return messages.collaborative.fuse(ego_features, maps, poses, messages.score_threshold)
+        return messages.fuser.fuse(ego_features, maps, poses, messages.score_threshold)
 
     return messages.memoized_stage1(sequence, index, domain, members, poses, fuse,
                                     None if indices is None else tuple(frames), None if codecs is None else tuple(through),

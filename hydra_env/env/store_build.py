@@ -35,6 +35,7 @@ import torch
 
 from hydra_env.config import EnvConfig
 from hydra_env.core.files import describe_size
+from hydra_env.core.plugins import is_plugin_model
 from hydra_env.core.version import __version__
 from hydra_env.data.frame import Frame
 from hydra_env.data.storage.atomic import TMP_TAG, claim_own, new_sibling, recover, write_lock
@@ -99,10 +100,13 @@ class StorePlan:
 
 
 def store_members(config: EnvConfig, zoo_dir: str | None = None) -> tuple[tuple[str, str], ...]:
-    """``(model, domain)`` of every collaborator kind the config's churn can bring (initial and mix; an
-    ``AgentSpec`` without a domain runs on its model's), in first-seen order."""
+    """``(model, domain)`` of every zoo collaborator kind the config's churn can bring (initial and mix;
+    an ``AgentSpec`` without a domain runs on its model's), in first-seen order. Detector plug-ins are
+    left out: with no zoo card to key their rows by, their messages are always computed."""
     out: dict[tuple[str, str], None] = {}
     for spec in (*config.churn.initial, *config.churn.mix):
+        if is_plugin_model(spec.model):
+            continue
         out[(spec.model, spec.domain or zoo.card(spec.model, zoo_dir or config.zoo_dir).info.domain)] = None
     return tuple(out)
 

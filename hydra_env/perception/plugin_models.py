@@ -8,7 +8,8 @@ Two entry-point groups, as for policies (:mod:`hydra_env.core.plugins`' trust ru
   :class:`~hydra_env.perception.protocols.FusionOperator`.
 
 :func:`load_plugin` takes an entry point's name, or a ``module:factory`` whose module the caller
-allowed; imports nothing else; calls the factory with the caller's keyword arguments; and runs the
+allowed; imports nothing else; calls the factory with the caller's keyword arguments (and
+``device="cpu"`` / ``"cuda:0"`` when a device is given: the env always gives its own); and runs the
 protocol check on what it returns, so a plug-in with a wrong grid, channel count or output is
 refused before any env uses it, in one line naming it (:class:`~hydra_env.perception.protocols.PluginError`).
 """
@@ -47,10 +48,11 @@ def _group(kind: str) -> str:
 
 def load_plugin(kind: str, name: str, allow_modules: Iterable[str] = (), *, ego: ModelInfo | None = None,
                 device: str | None = None, **kwargs: Any) -> Any:
-    """The plug-in model ``name`` of ``kind``, built with ``kwargs`` and checked against its protocol
-    (a fusion operator also against the ``ego``'s card). ``name``: an installed entry point of the
-    kind's group, or ``module:factory`` of a module in ``allow_modules``; anything else is refused
-    before an import (:class:`PluginError`)."""
+    """The plug-in model ``name`` of ``kind``, built with ``kwargs`` (plus ``device=device`` when
+    given, where its maps must then come back) and checked against its protocol (a fusion operator
+    also against the ``ego``'s card). ``name``: an installed entry point of the kind's group, or
+    ``module:factory`` of a module in ``allow_modules``; anything else is refused before an import
+    (:class:`PluginError`)."""
     group = _group(kind)
     allow = check_allow_modules(allow_modules)
     found = installed(group)
@@ -69,6 +71,8 @@ def load_plugin(kind: str, name: str, allow_modules: Iterable[str] = (), *, ego:
         raise PluginError(f"{kind} plug-in {name!r}: cannot import {target!r} ({exc})") from None
     if not callable(factory):
         raise PluginError(f"{kind} plug-in {name!r}: {target!r} is a {type(factory).__name__}, not a factory")
+    if device is not None:
+        kwargs = {**kwargs, "device": str(device)}
     try:
         model = factory(**kwargs)
     except Exception as exc:  # noqa: BLE001 - a user's constructor: name it, keep one line
