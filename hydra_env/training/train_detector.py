@@ -94,18 +94,30 @@ def _load_checkpoint(path: Path, config: TrainConfig, model: Detector, optim: to
 
 def train_detector(config: TrainConfig, resume: bool = True, progress: bool = True,
                    train_source: FrameSource | None = None,
-                   val_source: FrameSource | None = None) -> tuple[Detector, APTable, Path]:
+                   val_source: FrameSource | None = None,
+                   model: Detector | None = None) -> tuple[Detector, APTable, Path]:
     """Train (or resume) a run; returns the model, its final validation table and the run folder.
 
     ``train_source`` / ``val_source`` replace the generated training / validation splits with any
     frame source (e.g. a recorded dataset, ``hydra_env.data.formats.open_dataset``), read in
     ``config.domain`` every ``config.frame_stride``-th frame; None keeps the generated split. A
     resumed run must be given the same sources (the checkpoint records only ``config``: put the
-    dataset's root in ``config.extra`` so that another dataset is refused)."""
+    dataset's root in ``config.extra`` so that another dataset is refused).
+
+    ``model`` trains a caller's own :class:`Detector` variant (e.g. a smaller encoder, the example
+    plug-in package ``examples/hydra_plugins_example``) with this loop instead of a fresh
+    ``Detector.create(config.run_name, config.arch, config.domain, config.seed)``; its
+    ``info.name`` must be ``config.run_name`` (a ``ValueError`` names both otherwise), and the caller
+    seeds its initial weights. None (default) is that fresh detector."""
+    if model is not None and model.info.name != config.run_name:
+        raise ValueError(f"train_detector: the model is named {model.info.name!r} but the run is "
+                         f"{config.run_name!r} (config.run_name); pass TrainConfig(name={model.info.name!r}) "
+                         "or a model of that name")
     run = Path(config.out_dir) / config.run_name
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(asdict(config), indent=1))
-    model = Detector.create(config.run_name, config.arch, config.domain, config.seed)
+    if model is None:
+        model = Detector.create(config.run_name, config.arch, config.domain, config.seed)
     feature_grid = in_grid = model.info.feature_grid  # every grid spans the same range: crops agree
     rng = np.random.default_rng([config.seed, 77])
     optim = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
