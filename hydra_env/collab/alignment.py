@@ -95,7 +95,8 @@ from hydra_env.collab.pose_graph import PoseGraph, PoseGraphConfig, PoseGraphRes
 from hydra_env.geometry.transforms import transform_boxes, wrap_angle
 from hydra_env.core.detections import Detections
 
-__all__ = ["AGPGOConfig", "AlignmentResult", "CoAlignConfig", "UNCORRECTED_VARIANCE", "ag_pgo", "coalign"]
+__all__ = ["AGPGOConfig", "AlignmentResult", "CoAlignConfig", "UNCORRECTED_VARIANCE", "ag_pgo", "coalign",
+           "matched_boxes"]
 
 UNCORRECTED_VARIANCE = 1e6
 """Diagonal of the covariance reported for an agent whose pose was not corrected (m^2, rad^2)."""
@@ -324,6 +325,18 @@ def _solve_group(members: list[int], edges: list[tuple[int, np.ndarray, np.ndarr
         edge_agent=agent_idx, edge_landmark=anchor_idx, measurements=boxes[:, [0, 1, 6]],
         information=information, **priors)
     return solve_pose_graph(graph, solver)
+
+
+def matched_boxes(anchors: Detections, dets: Detections, pose: np.ndarray, config: AGPGOConfig | None = None) -> int:
+    """How many of ``dets`` (an agent's own boxes, its frame) placed at ``pose`` (ego frame) AG-PGO's
+    tight re-match pairs one-to-one with ``anchors``: same class, centres within ``rematch_distance``,
+    yaws within ``match_yaw``, boxes and anchors of score >= ``min_score`` (``config``'s; default
+    :class:`AGPGOConfig`): how much of the agent's view a pose explains."""
+    cfg = config if config is not None else AGPGOConfig()
+    rows, _ = _match(dets.select(dets.scores >= cfg.min_score), np.asarray(pose, dtype=np.float64),
+                     anchors.select(anchors.scores >= cfg.min_score), cfg.rematch_distance, cfg.match_yaw,
+                     cfg.yaw_free_labels)
+    return int(len(rows))
 
 
 def _match(dets: Detections, pose: np.ndarray, anchors: Detections, gate: float, yaw_gate: float,

@@ -49,7 +49,7 @@ from hydra_env.core.ranges import in_range
 from hydra_env.data.frame import Frame
 from hydra_env.env.attacks import ActiveAttack
 from hydra_env.env.messages import Member, MessageCache
-from hydra_env.env.suspicion import checked_pose
+from hydra_env.env.suspicion import repose
 from hydra_env.env.types import EGO_INDEX, Alignment, Route
 from hydra_env.geometry.transforms import se2_compose, se2_relative
 
@@ -281,15 +281,16 @@ class FusionPipeline:
 
     def _checked_poses(self, request: FusionRequest, agents: list[str]) -> FusionRequest:
         """``request`` with every collaborator whose boxes contradict its report by more than
-        ``pose_check`` (``EnvConfig.pose_check``) placed where its boxes say, at :data:`REPOSED_STD`."""
+        ``pose_check`` (``EnvConfig.pose_check``), and that they fit better there, placed where its boxes
+        say, at :data:`REPOSED_STD` (:func:`hydra_env.env.suspicion.repose`)."""
         limit = float(self.config.pose_check)
         anchors = ego_alone(self.messages, request.sequence, request.index, request.ego_domain)
         agents_out = dict(request.agents)
         for a in agents:
             routed = request.agents[a]
-            checked = checked_pose(anchors, self._boxes(request, a), routed.reported)
-            if checked is not None and (checked[1] > limit or checked[2] > 2.0 * limit):
-                agents_out[a] = replace(routed, reported=checked[0], nominal_std=REPOSED_STD.copy())
+            pose = repose(anchors, self._boxes(request, a), routed.reported, limit)
+            if pose is not None:
+                agents_out[a] = replace(routed, reported=pose, nominal_std=REPOSED_STD.copy())
         return replace(request, agents=agents_out)
 
     def _own_boxes(self, request: FusionRequest, agents: list[str]) -> list[tuple[Detections, np.ndarray]]:

@@ -18,13 +18,13 @@ from typing import Any
 
 import numpy as np
 
-from hydra_env.collab.alignment import AGPGOConfig, ag_pgo
+from hydra_env.collab.alignment import AGPGOConfig, ag_pgo, matched_boxes
 from hydra_env.collab.occupancy import EVIDENCE_CELL, pass_density
 from hydra_env.core.detections import Detections
 from hydra_env.env.spaces import unpack_boxes, unpack_detections
 from hydra_env.geometry.transforms import se2_relative, transform_boxes
 
-__all__ = ["POSE_CHECK", "checked_pose", "free_space_score", "pose_correction"]
+__all__ = ["POSE_CHECK", "checked_pose", "free_space_score", "pose_correction", "repose"]
 
 POSE_CHECK = AGPGOConfig(match_distance=6.0, rematch_distance=1.5, rounds=3)
 """AG-PGO for the check: a first gate wide enough for a lie of metres, then the fine rounds."""
@@ -57,6 +57,22 @@ def checked_pose(anchors: Detections, own: Detections, reported: np.ndarray) -> 
         return None
     d = se2_relative(reported, res.poses[0])
     return np.asarray(res.poses[0], dtype=np.float64), float(np.hypot(d[0], d[1])), float(abs(np.rad2deg(d[2])))
+
+
+def repose(anchors: Detections, own: Detections, reported: np.ndarray, limit: float) -> np.ndarray | None:
+    """Where ``EnvConfig.pose_check`` fuses a collaborator instead of its ``reported`` pose (ego frame),
+    or None to keep the report: the :func:`checked_pose` fit of its boxes ``own`` to the ego's
+    ``anchors`` when it moves the report by more than ``limit`` metres or ``2 limit`` degrees **and**
+    pairs more of its boxes with anchors than the report does (:func:`matched_boxes`, the fine
+    re-match gate). The second test keeps an honest agent whose boxes already fit where it says:
+    a wide first gate can pull it onto the wrong anchors, a fit that explains no more of its view."""
+    reported = np.asarray(reported, dtype=np.float64)
+    checked = checked_pose(anchors, own, reported)
+    if checked is None or not (checked[1] > limit or checked[2] > 2.0 * limit):
+        return None
+    if matched_boxes(anchors, own, checked[0], POSE_CHECK) <= matched_boxes(anchors, own, reported, POSE_CHECK):
+        return None
+    return checked[0]
 
 
 def pose_correction(observation: Mapping[str, Any], ego_observation: Mapping[str, Any]) -> tuple[float, float] | None:
