@@ -403,8 +403,9 @@ class EnvConfig:
     """A defense beyond the paper (issue 31): before stage 1, the paper's AG-PGO without the prior
     (the claimed accuracy is not trusted; :data:`hydra_env.env.suspicion.POSE_CHECK`'s wide first gate)
     fits every routed collaborator's own boxes to the ego's; one it moves by more than this many
-    metres, or by more than twice this many degrees, is fused at the pose its boxes say instead of
-    the one it reports, with :data:`hydra_env.env.pipeline.REPOSED_STD` as its accuracy (a pose liar
+    metres, or by more than twice this many degrees, to a pose where more of its boxes pair with the
+    ego's than at its report (:func:`hydra_env.env.suspicion.repose`), is fused at the pose its boxes
+    say instead of the one it reports, with :data:`hydra_env.env.pipeline.REPOSED_STD` as its accuracy (a pose liar
     keeps its map's gain; 1.5 separates the issue-31 liar from honest agents on held-out worlds,
     ``docs/attacks.md``). ``None`` (default): off, today's fusion."""
     observe_route_bytes: bool = False
