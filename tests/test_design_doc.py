@@ -14,7 +14,8 @@ WALKED = ("hydra_env.env.parallel_env", "hydra_env.env.pipeline", "hydra_env.env
           "hydra_env.collab.late", "hydra_env.collab.merge", "hydra_env.collab.smoothing",
           "hydra_env.perception.collaborative", "hydra_env.perception.adapt", "hydra_env.core.ranges",
           "hydra_env.metrics", "hydra_env.config", "hydra_env.env.attacks", "hydra_env.collab.attacks",
-          "hydra_env.collab.occupancy", "hydra_env.perception.adversarial", "hydra_env.env.suspicion")
+          "hydra_env.collab.occupancy", "hydra_env.perception.adversarial", "hydra_env.env.suspicion",
+          "hydra_env.perception.protocols")
 """The modules one step runs through (the doc's walk-through names their functions and classes)."""
 
 
