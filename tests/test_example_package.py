@@ -46,6 +46,11 @@ def test_the_installed_package_registers_its_plugins(installed: dict[str, str]) 
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split("\n")[:3] == ["hydra_plugins_example.detector:make_detector "
                                            "hydra_plugins_example.mpda:make_mpda", "32 96", "pp-d0-s0"]
+    listed = _run(installed, "-m", "hydra_env.cli", "zoo")
+    assert listed.returncode == 0, listed.stderr[-2000:]
+    rows = [ln.split()[:3] for ln in listed.stdout.splitlines() if ln.startswith(("plugin:tiny-pp", "mpda "))]
+    assert rows == [["plugin:tiny-pp", "hydra_env.detectors", "hydra_plugins_example.detector:make_detector"],
+                    ["mpda", "hydra_env.fusion", "hydra_plugins_example.mpda:make_mpda"]]
 
 
 def test_one_command_benchmarks_the_example_plugins(installed: dict[str, str], tmp_path: Path) -> None:

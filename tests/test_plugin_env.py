@@ -188,3 +188,24 @@ def test_bench_plays_plugins_from_the_command_line(plugins_on_path: str, tmp_pat
     assert set(ap) == {(t, p) for t in (default, plugged) for p in ("intermediate", "late")}
     assert ap[(default, "late")] == ap[(plugged, "late")]  # late fusion runs no stage 1 with members
     assert ap[(default, "intermediate")] != ap[(plugged, "intermediate")]
+
+
+def test_the_zoo_command_lists_installed_plugins_without_importing_them(monkeypatch: pytest.MonkeyPatch) -> None:
+    from importlib.metadata import EntryPoint
+
+    import hydra_env.core.plugins as core_plugins
+    from hydra_env.cli.zoo import plugin_listing
+
+    monkeypatch.setattr(core_plugins, "entry_points", lambda group: [])
+    assert plugin_listing() == ["\nplug-ins: none installed (docs/plugins.md: entry points of hydra_env.detectors, "
+                                "hydra_env.fusion, hydra_env.policies)"]
+    eps = [EntryPoint("mine", "never_imported_pkg.models:make", "hydra_env.detectors"),
+           EntryPoint("mpda", "never_imported_pkg.fusion:MPDA", "hydra_env.fusion"),
+           EntryPoint("router", "never_imported_pkg.router:Router", "hydra_env.policies")]
+    monkeypatch.setattr(core_plugins, "entry_points", lambda group: [e for e in eps if e.group == group])
+    lines = plugin_listing()
+    assert [ln.split()[:3] for ln in lines[1:]] == [
+        ["plugin:mine", "hydra_env.detectors", "never_imported_pkg.models:make"],
+        ["mpda", "hydra_env.fusion", "never_imported_pkg.fusion:MPDA"],
+        ["router", "hydra_env.policies", "never_imported_pkg.router:Router"]]
+    assert "never_imported_pkg" not in sys.modules

@@ -61,7 +61,30 @@ def _cmd_zoo(args: argparse.Namespace) -> int:
         minutes = a.total_minutes if "train_minutes" in a.training else "-"
         print(f"{name:<22}{a.method:<8}{a.sender:<16}{a.receiver:<14}{steps:>6}"
               f"{minutes:>9}  {'-' if ratio is None else f'{ratio:.3f}'}")
+    for line in plugin_listing():
+        print(line)
     return 0
+
+
+def plugin_listing() -> list[str]:
+    """The installed plug-ins (entry points of ``hydra_env.detectors``, ``hydra_env.fusion`` and
+    ``hydra_env.policies``) with how a config names each, read from package metadata: nothing is
+    imported, so a listed plug-in is checked only when an env or a bench loads it."""
+    from hydra_env.bench.policy_strings import ENTRY_POINT_GROUP
+    from hydra_env.core.plugins import PLUGIN_MODEL_PREFIX, installed
+    from hydra_env.perception.plugin_models import DETECTOR_GROUP, FUSION_GROUP
+
+    groups = ((DETECTOR_GROUP, "AgentSpec / --collaborators", PLUGIN_MODEL_PREFIX),
+              (FUSION_GROUP, "EnvConfig.fusion_operator / --fusion", ""),
+              (ENTRY_POINT_GROUP, "--policies", ""))
+    rows = [(f"{prefix}{name}", group, target, how) for group, how, prefix in groups
+            for name, target in sorted(installed(group).items())]
+    if not rows:
+        return ["\nplug-ins: none installed (docs/plugins.md: entry points of hydra_env.detectors, hydra_env.fusion, "
+                "hydra_env.policies)"]
+    out = [f"\n{'plug-in':<22}{'group':<22}{'target':<48}named in"]
+    out += [f"{name:<22}{group:<22}{target:<48}{how}" for name, group, target, how in rows]
+    return out
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -76,7 +99,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder (default: the package's)")
     ev.set_defaults(func=_cmd_eval_zoo)
 
-    zoo_cmd = _command(sub, "zoo", help="list the model zoo with each model's validation AP",
-                             description="List the shipped detectors (and the ones not trained yet) with their cards.")
+    zoo_cmd = _command(sub, "zoo", help="list the model zoo with each model's validation AP, and the plug-ins",
+                             description="List the shipped detectors (and the ones not trained yet) with their cards, the "
+                                         "trained aligners, and the installed plug-ins (not imported).")
     zoo_cmd.add_argument("--zoo-dir", type=Path, default=None, help="zoo folder (default: the package's)")
     zoo_cmd.set_defaults(func=_cmd_zoo)
