@@ -146,6 +146,9 @@ def test_bench_axes_tag_jobs_and_allow_modules_only_where_named() -> None:
     plain = [j for j in homogeneous if j.tag.endswith("fusion=default")]
     assert len(plain) == 3 and all("allow_modules" not in dict(j.overrides) for j in plain)
     assert all(dict(j.overrides)["fusion_operator"] is None for j in plain)
+    crowd = build_jobs(["latent"], ["hydra"], [0.0], 1, 2, collaborators=("pp-d0-s0",) * 20)[0]
+    assert dict(crowd.overrides)["max_agents"] == 20  # the id pool holds every initial agent
+    assert "max_agents" not in dict(latent[0].overrides)
     with pytest.raises(ValueError, match=r"collaborators = .*: they replace the collaborators of the presets"):
         build_jobs(["churn"], ["hydra"], [0.0], 1, 2, collaborators=kinds)
     with pytest.raises(ValueError, match=r"^fusion = 'a b': each value must be 'default'"):

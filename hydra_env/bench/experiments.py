@@ -113,13 +113,16 @@ def _with_collaborators(job: Job, kinds: Sequence[str]) -> Job:
     at the job's pose noise), tagged ``kinds=...``; any other job as it is."""
     from dataclasses import replace
 
-    from hydra_env.config import AgentSpec, ChurnConfig, PoseNoise
+    from hydra_env.config import AgentSpec, ChurnConfig, EnvConfig, PoseNoise
 
     if job.preset not in COLLABORATOR_PRESETS or any(k == "churn" for k, _ in job.overrides):
         return job  # heldout, homogeneous and scalability set their own agents
     churn = ChurnConfig(initial=tuple(AgentSpec(m) for m in kinds), leave_out_of_range=False,
                         pose_noise=PoseNoise.sigma(job.noise))
-    return _tagged(replace(job, overrides=(*job.overrides, ("churn", churn))), f"kinds={','.join(kinds)}")
+    overrides = (*job.overrides, ("churn", churn))
+    if len(kinds) > EnvConfig.max_agents:  # each initial agent takes a fresh id of the pool
+        overrides += (("max_agents", len(kinds)),)
+    return _tagged(replace(job, overrides=overrides), f"kinds={','.join(kinds)}")
 
 
 def _fused(job: Job, operator: str) -> Job:
