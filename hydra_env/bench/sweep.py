@@ -421,13 +421,10 @@ class _Checker:
         return tuple(out)
 
     def collaborators(self, value: Any) -> tuple[str, ...]:
-        """The ``collaborators`` list: non-empty strings, a kind may repeat (two agents of one kind)."""
+        """The ``collaborators`` list's types: non-empty strings, a kind may repeat (two agents of one kind)."""
         if not isinstance(value, list) or not value:
             raise self.fail("collaborators", value, "must be a non-empty list of zoo model names or 'plugin:NAME'")
-        if len(value) > MAX_COLLABORATORS:
-            raise self.fail("collaborators", f"<{len(value)} values>", f"at most {MAX_COLLABORATORS} (the bound "
-                            "hydra_env.bench.sweep.MAX_COLLABORATORS)")
-        for v in value:
+        for v in value:  # their count and names: plugin_axes_error, through check_grid
             if not isinstance(v, str) or not v.strip():
                 raise self.fail("collaborators", v, "each value must be a non-empty string")
         return tuple(value)

@@ -319,22 +319,23 @@ class MessageCache:
         """``(H, W)``: the sender's own head's confidence on its map (what a sparse codec thresholds)."""
         if attack is not None:
             return self.cache.get(("confidence", sequence, index, agent_index, model, domain, attack),
-                                  lambda: self._confidence_of(model)(
+                                  lambda: self.confidence_of(model)(
                                       self.message(sequence, index, agent_index, model, domain, attack=attack).features))
         if self._shares_message(model):
             return self.products.confidence(sequence, index, agent_index, model, domain)  # type: ignore[union-attr]
 
         def compute() -> np.ndarray:
             msg = self.message(sequence, index, agent_index, model, domain)
-            return self._confidence_of(model)(msg.features)
+            return self.confidence_of(model)(msg.features)
 
         stored = self._stored("confidence", sequence, index, agent_index, model, domain)
         if stored is not None:
             return stored
         return self.cache.get(("confidence", sequence, index, agent_index, model, domain), compute)
 
-    def _confidence_of(self, model: str) -> Callable[[torch.Tensor], np.ndarray]:
-        """``model``'s confidence map (what a sparse codec thresholds): a plug-in without one is refused."""
+    def confidence_of(self, model: str) -> Callable[[torch.Tensor], np.ndarray]:
+        """``model``'s confidence map function (what a sparse codec thresholds); ``ValueError`` for a plug-in
+        without one (the env asks at construction when a sparse codec is configured)."""
         det = self.model(model)
         if not callable(getattr(det, "confidence", None)):
             raise ValueError(f"detector plug-in {model!r} has no confidence(map), which a sparse feature codec needs "

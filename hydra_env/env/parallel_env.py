@@ -216,10 +216,8 @@ class HydraParallelEnv(ParallelEnv):
                              "sender's own head on its own grid, which an aligned sender (feature_aligners) does not send")
         if any(c.needs_confidence for c in self.route_codecs):  # a sparse codec thresholds the sender's confidence
             for spec in (*self.config.churn.initial, *self.config.churn.mix):
-                if is_plugin_model(spec.model) and not callable(getattr(self.messages.model(spec.model), "confidence", None)):
-                    raise ValueError(f"EnvConfig.feature_codecs {self.config.feature_codecs}: a sparse codec picks cells "
-                                     f"by the sender's confidence, but detector plug-in {spec.model!r} has no "
-                                     "confidence(map) (docs/plugins.md)")
+                if is_plugin_model(spec.model):  # loaded already; zoo detectors all have one and load when they join
+                    self.messages.confidence_of(spec.model)  # refuses a plug-in without one, now
         n_routes = len(Route) + len(self.route_codecs)
         pool = [f"cav_{i:03d}" for i in range(self.config.max_agents)]
         self.possible_agents = [EGO, *pool]

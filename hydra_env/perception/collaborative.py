@@ -24,6 +24,7 @@ from hydra_env.perception.adapt import adapt_to
 from hydra_env.perception.detector import Detector
 from hydra_env.perception.fusion import PyramidFusion
 from hydra_env.perception.head import CenterHead, decode_head
+from hydra_env.perception.protocols import check_fuse_inputs
 from hydra_env.core.detections import Detections
 from hydra_env.perception.types import ModelInfo
 from hydra_env.perception.warp import warp_mask, warp_to_ego
@@ -88,14 +89,7 @@ class CollaborativeModel(nn.Module):
         """Stage 1: boxes in the ego frame from the ego's map and collaborators' maps (``(C, H, W)``
         each, already in the ego architecture's shape) placed with ``rel_poses (K, 3)``."""
         self.eval()
-        poses = np.asarray(rel_poses, dtype=np.float64).reshape(-1, 3)
-        if len(poses) != len(collaborator_features):
-            raise ValueError(f"fuse: {len(collaborator_features)} collaborator maps but {len(poses)} poses")
-        expected = (self.info.feature_channels, self.info.feature_grid.ny, self.info.feature_grid.nx)
-        for i, f in enumerate([ego_features, *collaborator_features]):
-            if tuple(f.shape) != expected:
-                who = "ego" if i == 0 else f"collaborator {i - 1}"
-                raise ValueError(f"fuse: the {who} map must have shape {expected} (adapt it first); got {tuple(f.shape)}")
+        poses = check_fuse_inputs("fuse", self.info, ego_features, collaborator_features, rel_poses)
         device = self.detector.device  # maps come from caches, stores and codecs on the CPU
         stack = torch.stack([m.to(device) for m in (ego_features, *collaborator_features)])
         outputs, _ = self.fused_outputs([stack], [poses])

@@ -26,8 +26,8 @@ import torch
 from hydra_env.core.detections import Detections
 from hydra_env.perception.types import ModelInfo
 
-__all__ = ["DetectorModel", "FusionOperator", "PluginError", "check_detector", "check_fusion_operator",
-           "probe_cloud"]
+__all__ = ["DetectorModel", "FusionOperator", "PluginError", "check_detector", "check_fuse_inputs",
+           "check_fusion_operator", "probe_cloud"]
 
 
 class PluginError(ValueError):
@@ -53,6 +53,22 @@ class FusionOperator(Protocol):
 
     def fuse(self, ego_features: torch.Tensor, collaborator_features: Any, rel_poses: Any,
              score_threshold: float = 0.1) -> Detections: ...
+
+
+def check_fuse_inputs(what: str, info: ModelInfo, ego_features: torch.Tensor, collaborator_features: Any,
+                      rel_poses: Any) -> np.ndarray:
+    """``rel_poses`` as ``(K, 3)`` float64 after checking what a ``fuse`` call gets: one pose per
+    collaborator map, every map of ``info``'s ``(channels, ny, nx)``; else ``ValueError`` naming
+    ``what`` (the caller, e.g. ``"fuse"``). For fusion operators, ours and a plug-in's alike."""
+    poses = np.asarray(rel_poses, dtype=np.float64).reshape(-1, 3)
+    if len(poses) != len(collaborator_features):
+        raise ValueError(f"{what}: {len(collaborator_features)} collaborator maps but {len(poses)} poses")
+    expected = _map_shape(info)
+    for i, f in enumerate([ego_features, *collaborator_features]):
+        if tuple(f.shape) != expected:
+            who = "ego" if i == 0 else f"collaborator {i - 1}"
+            raise ValueError(f"{what}: the {who} map must have shape {expected} (adapt it first); got {tuple(f.shape)}")
+    return poses
 
 
 def probe_cloud(seed: int = 0, n: int = 2000) -> np.ndarray:

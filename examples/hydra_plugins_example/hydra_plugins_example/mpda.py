@@ -51,6 +51,7 @@ from hydra_env.core.detections import Detections
 from hydra_env.perception.collaborative import CollaborativeModel
 from hydra_env.perception.fusion import Conv1x1, masked_agent_softmax
 from hydra_env.perception.head import decode_head
+from hydra_env.perception.protocols import check_fuse_inputs
 from hydra_env.perception.types import ModelInfo
 from hydra_env.perception.warp import warp_mask, warp_to_ego
 
@@ -233,15 +234,7 @@ class MPDA(nn.Module):
         """Boxes in the ego frame from the ego's map and the collaborators' maps (``(C, H, W)`` each, on
         the ego's grid and channels: the env adapts them) placed with ``rel_poses (K, 3)``."""
         self.eval()
-        poses = np.asarray(rel_poses, dtype=np.float64).reshape(-1, 3)
-        if len(poses) != len(collaborator_features):
-            raise ValueError(f"mpda.fuse: {len(collaborator_features)} collaborator maps but {len(poses)} poses")
-        expected = (self.info.feature_channels, self.info.feature_grid.ny, self.info.feature_grid.nx)
-        for i, f in enumerate([ego_features, *collaborator_features]):
-            if tuple(f.shape) != expected:
-                who = "ego" if i == 0 else f"collaborator {i - 1}"
-                raise ValueError(f"mpda.fuse: the {who} map must have shape {expected} (adapt it first); "
-                                 f"got {tuple(f.shape)}")
+        poses = check_fuse_inputs("mpda.fuse", self.info, ego_features, collaborator_features, rel_poses)
         device = self.ego.detector.device
         stack = torch.stack([m.to(device=device, dtype=torch.float32) for m in (ego_features, *collaborator_features)])
         fused, _ = self.fused_maps([stack], [poses])

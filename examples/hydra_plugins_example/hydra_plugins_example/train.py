@@ -31,6 +31,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from hydra_env.core.checks import check_field, is_int
+
 __all__ = ["MPDATrainConfig", "evaluate_mpda", "main", "mpda_batch_loss", "train_mpda", "train_tiny_pp",
            "validate_mpda"]
 
@@ -108,8 +110,7 @@ class MPDATrainConfig:
         for name in ("steps", "batch_size", "train_sequences", "frame_stride", "val_sequences", "val_frame_stride",
                      "max_collaborators", "val_groups", "log_every", "checkpoint_every"):
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"MPDATrainConfig.{name} must be an int >= 1; got {v!r}")
+            check_field(is_int(v) and v >= 1, "MPDATrainConfig", name, v, "an int >= 1")
         if not self.collaborators:
             raise ValueError("MPDATrainConfig.collaborators must name at least one zoo kind")
 
