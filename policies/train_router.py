@@ -91,6 +91,8 @@ class TrainRouterArgs:
     attacks: tuple[str, ...] = ()  # attack kinds in the arrival mix (hydra_env.config.with_attackers; bare flag: none, every agent honest)
     attack_share: float = 0.25  # share of arrivals that lie, with attacks
     attack_map: bool = True  # spoof / remove also attack the map by PGD (Attack.feature_attack); off: box-only lies, far cheaper to train on
+    misjudge_cost: float = 0.0  # reward less this per collaborator misjudged (a liar not DROPped, an honest one DROPped): CentralRouterEnv's privileged training signal; 0: AP alone
+    init_from: str = ""  # start from this router checkpoint's weights (same slots, net_arch, features and env), not from scratch ("": scratch)
     device: str = "cpu"  # where the envs' models run (EnvConfig.device: cpu, cuda, cuda:N; PPO's small MLP stays on the CPU)
     save_every: int = 2048  # env steps between checkpoint + resume-file writes (0: only at the end)
     resume: bool = False  # continue from <log>/resume.zip (written every save_every steps)
@@ -159,7 +161,7 @@ def make_router_env(args: TrainRouterArgs, rank: int) -> Callable[[], Any]:
         noise = args.pose_noises[rank % len(args.pose_noises)]
         preset = args.presets[rank % len(args.presets)] if args.presets else args.preset
         env = CentralRouterEnv(slots=args.slots, smoothing=args.smoothing, config=_env_config(args, noise, preset),
-                               features=args.features)
+                               features=args.features, misjudge_cost=args.misjudge_cost)
         return Monitor(env)
 
     return build
@@ -215,11 +217,27 @@ def _training_vec_env(args: TrainRouterArgs) -> Any:
         noise = args.pose_noises[rank % len(args.pose_noises)]
         preset = args.presets[rank % len(args.presets)] if args.presets else args.preset
         per_env.append({"slots": args.slots, "smoothing": args.smoothing, "config": _env_config(args, noise, preset),
-                        "features": args.features})
+                        "features": args.features, "misjudge_cost": args.misjudge_cost})
     mode = "async" if args.subproc and args.n_envs > 1 else "sync"
     inner = CentralRouterVectorEnv(args.n_envs, mode=mode, autoreset_mode="SameStep", env_kwargs=per_env,
                                    threads=args.threads)
     return VecMonitor(SB3VectorEnv(inner))
+
+
+def initial_weights(policy: Any, args: TrainRouterArgs) -> None:
+    """Load ``args.init_from``'s weights into ``policy`` (a fine-tuning start); a checkpoint of
+    other slots, layers, features or env is a ``ValueError`` naming what differs."""
+    from policies.learned_router import ENFORCED, load_checkpoint
+
+    loaded, card = load_checkpoint(args.init_from)
+    have = training_env_signature(args)
+    diffs = [f"{name} {theirs!r} (this run: {ours!r})" for name, theirs, ours in (
+        ("slots", card.slots, args.slots), ("net_arch", card.net_arch, tuple(args.net_arch)),
+        ("features", card.features, args.features), *((k, card.env[k], have[k]) for k in ENFORCED))
+        if theirs != ours]
+    if diffs:
+        raise ValueError(f"init_from {args.init_from} does not fit this run: {'; '.join(diffs)}")
+    policy.load_state_dict(loaded.state_dict(), strict=True)
 
 
 def resume_path(args: TrainRouterArgs) -> Path:
@@ -247,6 +265,8 @@ def train_router(args: TrainRouterArgs, save: Callable[[Any, dict[str, Any]], No
                     learning_rate=args.learning_rate, gamma=args.gamma, gae_lambda=args.gae_lambda,
                     ent_coef=args.ent_coef, seed=args.seed, device="cpu", verbose=0,
                     policy_kwargs={"net_arch": list(args.net_arch), "activation_fn": torch.nn.Tanh})
+        if args.init_from:
+            initial_weights(model.policy, args)
     t0, start = time.time(), int(model.num_timesteps)
     model.set_logger(configure(log_dir if not start else str(Path(log_dir) / f"resumed-{start}"), ["csv"]))
 

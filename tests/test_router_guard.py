@@ -170,3 +170,73 @@ def test_guard_router_scores_its_drop_probability(tmp_path) -> None:  # noqa: AN
     for agent, p in suspicion.items():
         assert p == pytest.approx(float(dist[slot[agent]].probs[0, 0]))
         assert actions[agent] == int(dist[slot[agent]].probs[0].argmax())  # deterministic: the mode
+
+
+def _liar_slot(env: CentralRouterEnv) -> tuple[int, list[int]]:
+    occupants = env.parallel.state_slots.occupants
+    liars = [i for i, a in enumerate(occupants) if a is not None and env.base.churn.live[a].attack is not None]
+    honest = [i for i, a in enumerate(occupants) if a is not None and i not in liars]
+    assert len(liars) == 1 and len(honest) == 2
+    return liars[0], honest
+
+
+def test_misjudge_cost_prices_each_misjudged_collaborator() -> None:
+    kwargs = {"preset": "attack", "slots": 3, "dataset": dataclasses.replace(TINY, num_frames=5), "attack": "pose"}
+    priced, plain = CentralRouterEnv(misjudge_cost=0.25, **kwargs), CentralRouterEnv(**kwargs)
+    priced.reset(seed=3), plain.reset(seed=3)
+    liar, honest = _liar_slot(priced)
+    assert _liar_slot(plain) == (liar, honest)  # same seed, same join order
+    late = np.array([1, 1, 1, 2])
+    keep_all = late.copy()
+    drop_liar = late.copy()
+    drop_liar[liar] = 0
+    drop_honest = drop_liar.copy()
+    drop_honest[honest[0]] = 0
+    drop_wrong = late.copy()
+    drop_wrong[honest] = 0
+    for action, wrong in ((keep_all, 1), (drop_liar, 0), (drop_wrong, 3)):  # the liar kept, two honest dropped
+        _, r, _, _, info = priced.step(action)
+        _, r0, _, _, info0 = plain.step(action)
+        assert info["misjudged"] == wrong and "misjudged" not in info0
+        assert r == pytest.approx(r0 - 0.25 * wrong, abs=1e-12) and info["ap"] == info0["ap"]
+    _, r, _, _, info = priced.step(drop_honest)
+    assert info["misjudged"] == 1  # the liar dropped, one honest agent dropped
+    for bad in (-0.1, float("nan"), float("inf"), True, "0.1"):
+        with pytest.raises(ValueError, match="misjudge_cost must be a finite number >= 0"):
+            CentralRouterEnv(misjudge_cost=bad, **kwargs)
+
+
+def test_misjudge_cost_counts_honest_drops_where_no_one_lies() -> None:
+    env = CentralRouterEnv(preset="latent", slots=3, dataset=TINY, misjudge_cost=1.0)
+    env.reset(seed=0)
+    live = sum(a is not None for a in env.parallel.state_slots.occupants)
+    _, _, _, _, info = env.step(np.array([0, 0, 0, 2]))
+    assert info["misjudged"] == live == 3
+    _, _, _, _, info = env.step(np.array([1, 2, 1, 2]))
+    assert info["misjudged"] == 0
+
+
+def test_train_router_fine_tunes_from_a_checkpoint(tmp_path) -> None:  # noqa: ANN001
+    import torch
+
+    from policies.learned_router import RouterCard, build_policy, save_checkpoint
+    from policies.train_router import initial_weights, training_env_signature
+
+    args = parse_args(["--features", "guard", "--attacks", "spoof", "--misjudge-cost", "0.1", "--slots", "3",
+                       "--net-arch", "8", "--init-from", str(tmp_path / "start")])
+    assert args.misjudge_cost == 0.1 and args.init_from == str(tmp_path / "start")
+    start = build_policy(3, (8,), features="guard")
+    with torch.no_grad():
+        for p in start.parameters():
+            p.uniform_(-0.5, 0.5)
+    save_checkpoint(start, RouterCard.new(3, (8,), False, {"command": "test"}, {}, training_env_signature(args),
+                                          "guard"), tmp_path / "start")
+    fresh = build_policy(3, (8,), features="guard")
+    initial_weights(fresh, args)
+    for name, tensor in start.state_dict().items():
+        torch.testing.assert_close(fresh.state_dict()[name], tensor, rtol=0, atol=0)
+    other = dataclasses.replace(args, slots=4)
+    with pytest.raises(ValueError, match=r"does not fit this run: slots 3 \(this run: 4\)"):
+        initial_weights(build_policy(4, (8,), features="guard"), other)
+    with pytest.raises(ValueError, match=r"features 'guard' \(this run: 'relative'\)"):
+        initial_weights(fresh, dataclasses.replace(args, features="relative"))

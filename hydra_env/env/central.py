@@ -17,6 +17,13 @@ the slots whose route was replaced (empty when none). ``strict_mask=True`` raise
 instead. ``features="relative"`` (issue 30) widens each slot row with the ego-relative columns of
 :data:`~hydra_env.env.router_features.RELATIVE_FEATURES` (view overlap, boxes the ego lacks, the
 matched boxes' centre offset); the default ``"basic"`` is today's observation. Observations are fresh copies each call; ``step`` before ``reset`` raises ``RuntimeError``.
+
+``misjudge_cost=c`` (issue 31, a *training* signal, privileged) subtracts ``c`` from the reward for
+every collaborator whose route misjudges it: a liar (``infos[a]["truth"]["attack"]``) not DROPped, or
+an honest agent DROPped; ``info["misjudged"]`` counts them. The per-frame AP barely moves when one
+collaborator of several lies, so a router trained on AP alone learns little about liars
+(``docs/attacks.md``). The truth enters the reward only, never the observation, so a policy trained
+with it plays on observations alone. The default 0.0 leaves the reward and info as they were.
 Under links that cost (issue 29) the route count follows the base env's collaborator action space:
 with ``EnvConfig.feature_codecs`` each slot has ``3 + len(feature_codecs)`` routes (``3 + i``:
 INTERMEDIATE through codec ``i``), the observation gains ``route_kbit`` when the env observes route
@@ -37,6 +44,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from hydra_env.core.checks import is_finite_real
 from hydra_env.env.router_features import FEATURE_SETS, RouterObservation
 from hydra_env.env.spaces import copy_tree
 from hydra_env.env.types import EGO, Alignment, Route
@@ -60,7 +68,7 @@ class CentralRouterEnv(gym.Env):
 
     def __init__(self, preset: str = "churn", slots: int = 4, pose_noise: float = 0.0, smoothing: bool = False,
                  render_mode: str | None = None, config: Any = None, source: Any = None, strict_mask: bool = False,
-                 features: str = "basic", **overrides: Any) -> None:
+                 features: str = "basic", misjudge_cost: float = 0.0, **overrides: Any) -> None:
         from hydra_env.env.factory import make_parallel_env
 
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -70,6 +78,8 @@ class CentralRouterEnv(gym.Env):
                 raise ValueError(f"CentralRouterEnv: {name} must be a bool; got {flag!r}")
         if not isinstance(features, str) or features not in FEATURE_SETS:
             raise ValueError(f"CentralRouterEnv: features must be one of {sorted(FEATURE_SETS)}; got {features!r}")
+        if not (is_finite_real(misjudge_cost) and misjudge_cost >= 0):
+            raise ValueError(f"CentralRouterEnv: misjudge_cost must be a finite number >= 0; got {misjudge_cost!r}")
         self.render_mode = render_mode
         self.strict_mask = bool(strict_mask)
         base = make_parallel_env(  # a full config holds its own preset (pose_noise still must not be given)
@@ -79,6 +89,7 @@ class CentralRouterEnv(gym.Env):
         self.slots = slots
         self.smoothing = bool(smoothing)
         self.features = features
+        self.misjudge_cost = float(misjudge_cost)
         self.view = RouterObservation.for_env(base, slots, features)
         self.routes = self.view.routes
         self.observation_space = self.view.space()
@@ -114,15 +125,27 @@ class CentralRouterEnv(gym.Env):
         actions: dict[str, Any] = {EGO: np.array([int(a[-1]), int(self.smoothing)], dtype=np.int64)}
         for i in range(self.slots):
             actions[slot_name(i)] = int(Route.DROP) if i in masked else int(a[i])
+        misjudged = self._misjudged(actions) if self.misjudge_cost else 0  # the truth of the frame acted on
         obs, rewards, _, truncations, infos = self.parallel.step(actions)
         ego = infos[EGO]
         info = {"ap": ego.get("ap"), "reward_defined": ego.get("reward_defined"), "routes": ego.get("routes"),
                 "alignment": ego.get("alignment"), "frame": ego.get("frame"), "slots": ego.get("slots"),
                 "masked_slots": masked, **_comm_info(ego)}
+        reward = float(rewards[EGO])
+        if self.misjudge_cost:
+            info["misjudged"] = misjudged
+            reward -= self.misjudge_cost * misjudged
         truncated = bool(truncations[EGO])
         if not truncated:
             self._obs = self._observe(obs)
-        return copy_tree(self._obs), float(rewards[EGO]), False, truncated, info
+        return copy_tree(self._obs), reward, False, truncated, info
+
+    def _misjudged(self, actions: dict[str, Any]) -> int:
+        """How many live collaborators ``actions`` misjudge: a liar not DROPped, an honest agent DROPped
+        (privileged: the churn's truth of who attacks)."""
+        live = self.base.churn.live
+        return sum((live[agent].attack is not None) != (actions[slot_name(i)] == Route.DROP)
+                   for i, agent in enumerate(self.parallel.state_slots.occupants) if agent is not None)
 
     def _parse(self, action: Any) -> np.ndarray:
         """``slots + 1`` integers, routes in 0..routes-1 and the alignment in 0..2 (integral floats
