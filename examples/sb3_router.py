@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import gymnasium
 import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.logger import Logger
 
 import hydra_env  # noqa: F401 - registers hydra_env/CentralRouter-v0
 from hydra_env.data import DatasetConfig
@@ -39,6 +40,7 @@ def main(argv: Sequence[str] | None = None) -> tuple[float, float]:
                 ent_coef=0.01, seed=args.seed, device="cpu", policy_kwargs={"net_arch": [64, 64]})
     eval_env.action_space.seed(args.seed)
     random_reward = evaluate_router(lambda _: eval_env.action_space.sample(), eval_env, 3, 100)
+    model.set_logger(Logger(folder=None, output_formats=[]))  # no SB3 log folder (its default makes one in /tmp)
     model.learn(total_timesteps=args.steps)
     ppo_reward = evaluate_router(lambda o: model.predict(o, deterministic=True)[0], eval_env, 3, 100)
     print(f"mean per-step AP@0.5: random router {random_reward:.3f}, PPO after {args.steps} steps {ppo_reward:.3f}")

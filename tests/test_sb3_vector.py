@@ -47,12 +47,14 @@ def test_transitions_equal_dummy_vec_env_across_episode_ends() -> None:
 def test_ppo_learns_the_same_policy_on_either() -> None:
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     torch.set_num_threads(1)
     params = []
     for vec in _pair(1):
         model = PPO("MultiInputPolicy", vec, n_steps=8, batch_size=8, n_epochs=2, seed=0, device="cpu", verbose=0,
                     policy_kwargs={"net_arch": [16]})
+        model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default logger makes a /tmp/SB3-* folder
         model.learn(total_timesteps=16)
         params.append([p.detach().clone() for p in model.policy.parameters()])
         vec.close()
