@@ -586,11 +586,13 @@ def attack_churn(attack: str | Attack = "spoof", pose_noise: float | PoseNoise =
                        shuffle_initial=True)
 
 
-def with_attackers(churn: ChurnConfig, attacks: tuple[str | Attack, ...], share: float) -> ChurnConfig:
-    """``churn`` with liars in its arrival mix: every kind of ``churn.mix`` also arrives lying by each of
-    ``attacks`` (kinds of :data:`ATTACK_KINDS` with their defaults, or :class:`Attack`), so that a share
-    ``share`` of arrivals (in (0, 1)) lies, spread evenly over the kinds and the attacks; the initial
-    agents stay honest. How a router is trained with attackers it must notice (issue 31)."""
+def with_attackers(churn: ChurnConfig, attacks: tuple[str | Attack, ...], share: float,
+                   models: tuple[str, ...] | None = None) -> ChurnConfig:
+    """``churn`` with liars in its arrival mix: every kind of ``churn.mix`` (or only those whose model
+    is in ``models``) also arrives lying by each of ``attacks`` (kinds of :data:`ATTACK_KINDS` with
+    their defaults, or :class:`Attack`), so that a share ``share`` of arrivals (in (0, 1)) lies,
+    spread over the lying kinds by their weights and evenly over the attacks; the initial agents
+    stay honest. How a router is trained with attackers it must notice (issue 31)."""
     check_field(isinstance(churn, ChurnConfig) and bool(churn.mix), "with_attackers", "churn", churn,
                 "a ChurnConfig with a non-empty mix")
     check_field(isinstance(attacks, tuple) and len(attacks) > 0, "with_attackers", "attacks", attacks,
@@ -601,10 +603,15 @@ def with_attackers(churn: ChurnConfig, attacks: tuple[str | Attack, ...], share:
                     f"one of {list(ATTACK_KINDS)} or an Attack")
         made.append(a if isinstance(a, Attack) else Attack(a))
     check_field(is_finite_real(share) and 0 < share < 1, "with_attackers", "share", share, "a number in (0, 1)")
-    total = sum(s.weight for s in churn.mix)
+    in_mix = sorted({s.model for s in churn.mix})
+    check_field(models is None or (isinstance(models, tuple) and len(models) > 0
+                                   and all(isinstance(m, str) and m in in_mix for m in models)),
+                "with_attackers", "models", models, f"None or a non-empty tuple of the mix's models {in_mix}")
+    lying = tuple(s for s in churn.mix if models is None or s.model in models)
+    total, lying_total = sum(s.weight for s in churn.mix), sum(s.weight for s in lying)
     liar_weight = total * share / (1 - share)  # liars' total weight, so that liars / all = share
-    liars = tuple(replace(s, attack=a, weight=liar_weight * s.weight / total / len(made))
-                  for a in made for s in churn.mix)
+    liars = tuple(replace(s, attack=a, weight=liar_weight * s.weight / lying_total / len(made))
+                  for a in made for s in lying)
     return replace(churn, mix=(*churn.mix, *liars))
 
 

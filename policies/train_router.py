@@ -90,6 +90,7 @@ class TrainRouterArgs:
     features: str = "basic"  # the router's slot columns: "basic" (today's), "relative" (+ view overlap, boxes the ego lacks, matched-centre offset) or "guard" (+ free-space score and AG-PGO pose correction; the env observes ray evidence); RouterObservation
     attacks: tuple[str, ...] = ()  # attack kinds in the arrival mix (hydra_env.config.with_attackers; bare flag: none, every agent honest)
     attack_share: float = 0.25  # share of arrivals that lie, with attacks
+    liar_models: tuple[str, ...] = ()  # only these kinds of the mix lie, with attacks (bare flag: every kind)
     attack_map: bool = True  # spoof / remove also attack the map by PGD (Attack.feature_attack); off: box-only lies, far cheaper to train on
     misjudge_cost: float = 0.0  # reward less this per collaborator misjudged (a liar not DROPped, an honest one DROPped): CentralRouterEnv's privileged training signal; 0: AP alone
     init_from: str = ""  # start from this router checkpoint's weights (same slots, net_arch, features and env), not from scratch ("": scratch)
@@ -122,7 +123,10 @@ def _env_config(args: TrainRouterArgs, noise: float, preset: str | None = None) 
                                                          pose_noise=churn.pose_noise))
     if args.attacks:
         attacks = tuple(Attack(k, feature_attack=args.attack_map) for k in args.attacks)
-        cfg = dataclasses.replace(cfg, churn=with_attackers(cfg.churn, attacks, args.attack_share))
+        cfg = dataclasses.replace(cfg, churn=with_attackers(cfg.churn, attacks, args.attack_share,
+                                                            tuple(args.liar_models) or None))
+    elif args.liar_models:
+        raise ValueError("liar_models needs attacks (--attacks KIND ...)")
     return cfg
 
 

@@ -240,3 +240,21 @@ def test_train_router_fine_tunes_from_a_checkpoint(tmp_path) -> None:  # noqa: A
         initial_weights(build_policy(4, (8,), features="guard"), other)
     with pytest.raises(ValueError, match=r"features 'guard' \(this run: 'relative'\)"):
         initial_weights(fresh, dataclasses.replace(args, features="relative"))
+
+
+def test_with_attackers_can_make_only_some_kinds_lie() -> None:
+    churn = make_config("churn").churn
+    mixed = with_attackers(churn, ("spoof", "pose"), 0.3, models=("pp-d0-s0", "pp-d0-s7"))
+    liars = [s for s in mixed.mix if s.attack is not None]
+    assert {s.model for s in liars} == {"pp-d0-s0", "pp-d0-s7"} and len(liars) == 4
+    total = sum(s.weight for s in mixed.mix)
+    assert sum(s.weight for s in liars) / total == pytest.approx(0.3)
+    assert all(s.weight / total == pytest.approx(0.075) for s in liars)  # 0.3 over 2 kinds x 2 attacks
+    for bad in ((), ("pp-d9-s9",), ["pp-d0-s0"]):
+        with pytest.raises(ValueError, match="models"):
+            with_attackers(churn, ("spoof",), 0.3, models=bad)
+    args = parse_args(["--features", "guard", "--attacks", "spoof", "--liar-models", "pp-d0-s7"])
+    cfg = _env_config(args, 0.0)
+    assert {s.model for s in cfg.churn.mix if s.attack is not None} == {"pp-d0-s7"}
+    with pytest.raises(ValueError, match="liar_models needs attacks"):
+        _env_config(parse_args(["--liar-models", "pp-d0-s7"]), 0.0)
