@@ -48,9 +48,10 @@ __all__ = ["ATTACK_CHECKPOINT", "COMM_CHECKPOINT", "GuardRouter", "DEFAULT_CHECK
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-churn"
 """The shipped router: ``router-churn.safetensors`` + ``router-churn.json``."""
 COMM_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-comm"
-ATTACK_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-attack"
-"""The shipped router trained with liars in the arrival mix (issue 31; the ``"guard"`` view)."""
 """The shipped router under links that cost (issue 29): ``router-comm.safetensors`` + ``.json``."""
+ATTACK_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-attack"
+"""The shipped router trained with liars in the arrival mix and the misjudge cost (issue 31; the
+``"guard"`` view)."""
 
 PLAIN_ENV: dict[str, Any] = {"routes": len(Route), "feature_codecs": [], "observe_route_bytes": False, "link": None,
                              "comm_cost": 0.0}
@@ -393,8 +394,8 @@ class CommRouter(LearnedRouter):
 
 
 class GuardRouter(LearnedRouter):
-    """The shipped router trained with attackers (``policies/weights/router-attack``, issue 31): the
-    ``"guard"`` view (plays on an env with ``observe_ray_evidence``); ``explain()["suspicion"]`` is its
+    """The shipped router trained with attackers and the misjudge cost (``policies/weights/router-attack``,
+    issue 31): the ``"guard"`` view (plays on an env with ``observe_ray_evidence``); ``explain()["suspicion"]`` is its
     policy's probability of DROPping each collaborator, from which the bench draws its ROC."""
 
     name = "learned_guard"

@@ -98,8 +98,8 @@ on (``EnvConfig.occupancy_filter``; :data:`POLICY_ENVS`). ``oracle_guard`` is pr
 HyDRA with the true attackers DROPped, the bound of every DROP-based defense. ``pose_repair`` is HyDRA
 with the env's pose check on (``EnvConfig.pose_check``: a collaborator whose boxes contradict its
 report is fused where they say). ``learned_guard`` is the
-PPO router trained with liars in the arrival mix (``policies/weights/router-attack``, the ``"guard"`` view
-with the ego's ray evidence)."""
+PPO router trained with liars in the arrival mix and a misjudge cost in its reward
+(``policies/weights/router-attack``, the ``"guard"`` view with the ego's ray evidence)."""
 
 HEAL_ALIGNERS: tuple[str, ...] = ("heal-pp-d0-s7", "heal-pp-d1-s1", "heal-pp-d2-s2", "heal-second-d0-s3",
                                   "heal-voxelnet-d0-s4")
