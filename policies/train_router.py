@@ -230,17 +230,17 @@ def _training_vec_env(args: TrainRouterArgs) -> Any:
 
 def initial_weights(policy: Any, args: TrainRouterArgs) -> None:
     """Load ``args.init_from``'s weights into ``policy`` (a fine-tuning start); a checkpoint of
-    other slots, layers, features or env is a ``ValueError`` naming what differs."""
-    from policies.learned_router import ENFORCED, load_checkpoint
+    other slots, layers or features is a ``ValueError`` naming what differs, one of another env a
+    ``RouterEnvMismatch`` (the check a router's play makes)."""
+    from policies.learned_router import _check_env, load_checkpoint
 
     loaded, card = load_checkpoint(args.init_from)
-    have = training_env_signature(args)
     diffs = [f"{name} {theirs!r} (this run: {ours!r})" for name, theirs, ours in (
         ("slots", card.slots, args.slots), ("net_arch", card.net_arch, tuple(args.net_arch)),
-        ("features", card.features, args.features), *((k, card.env[k], have[k]) for k in ENFORCED))
-        if theirs != ours]
+        ("features", card.features, args.features)) if theirs != ours]
     if diffs:
         raise ValueError(f"init_from {args.init_from} does not fit this run: {'; '.join(diffs)}")
+    _check_env(card, _env_config(args, args.pose_noises[0]), args.init_from)  # routes, codecs, link: as when played
     policy.load_state_dict(loaded.state_dict(), strict=True)
 
 
