@@ -258,3 +258,12 @@ def test_with_attackers_can_make_only_some_kinds_lie() -> None:
     assert {s.model for s in cfg.churn.mix if s.attack is not None} == {"pp-d0-s7"}
     with pytest.raises(ValueError, match="liar_models needs attacks"):
         _env_config(parse_args(["--liar-models", "pp-d0-s7"]), 0.0)
+
+
+def test_train_router_refuses_to_fine_tune_from_another_env() -> None:
+    from policies.learned_router import COMM_CHECKPOINT, RouterEnvMismatch, build_policy
+    from policies.train_router import initial_weights
+
+    args = parse_args(["--init-from", str(COMM_CHECKPOINT)])  # router-comm: 7 codec routes; this run: 3, no link
+    with pytest.raises(RouterEnvMismatch, match="routes 7 \\(env: 3\\)"):
+        initial_weights(build_policy(4, (64, 64)), args)
