@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -175,14 +174,13 @@ def test_dair_calibration_symlinked_outside_the_root_is_refused(tmp_path: Path) 
     _refused(lambda: DAIRV2XDataset(root).frame(0, 0), calib, "calibration file", "leads outside the root")
 
 
-def test_contained_refuses_escapes_and_keeps_links_within() -> None:
+def test_contained_refuses_escapes_and_keeps_links_within(tmp_path: Path) -> None:
     from hydra_env.core.paths import PathEscapeError, contained
 
-    root = Path(os.environ.get("TMPDIR", "/tmp")).resolve() / f"contained-{os.getpid()}"
-    (root / "a").mkdir(parents=True, exist_ok=True)
+    root = tmp_path.resolve() / "contained"
+    (root / "a").mkdir(parents=True)
     link = root / "b"
-    if not link.is_symlink():
-        link.symlink_to(root / "a", target_is_directory=True)
+    link.symlink_to(root / "a", target_is_directory=True)
     assert contained(root, "b/x.json", "file") == root / "b/x.json"  # a link inside the root is fine
     assert contained(root, Path("a") / ".." / "a" / "y", "file") == root / "a/../a/y"
     for rel, rule in (("/etc/passwd", "absolute"), ("../x", "outside"), ("a/../../x", "outside"), ("", "usable"),
