@@ -41,9 +41,10 @@ from hydra_env.env.slots import SlotAssigner
 from hydra_env.perception.zoo import ZooError, card_sha256, check_state_dict, read_bytes, write_atomic
 from policies.base import check_flag, describe_value
 
-__all__ = ["ATTACK_CHECKPOINT", "COMM_CHECKPOINT", "GuardRouter", "DEFAULT_CHECKPOINT", "PLAIN_ENV", "CommRouter", "LearnedRouter", "RouterCard", "RouterCheckpointError",
+__all__ = ["ATTACK_CHECKPOINT", "COMM_CHECKPOINT", "GuardRouter", "DEFAULT_CHECKPOINT", "MLP_POLICY", "PLAIN_ENV",
+           "POLICY_KINDS", "SLOT_SHARED_POLICY", "CommRouter", "LearnedRouter", "RouterCard", "RouterCheckpointError",
            "RouterCheckpointMissing", "RouterEnvMismatch", "build_policy", "env_signature", "load_checkpoint",
-           "save_checkpoint"]
+           "policy_class", "save_checkpoint"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-churn"
 """The shipped router: ``router-churn.safetensors`` + ``router-churn.json``."""
@@ -52,6 +53,13 @@ COMM_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-comm"
 ATTACK_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-attack"
 """The shipped router trained with liars in the arrival mix and the misjudge cost (issue 31; the
 ``"guard"`` view)."""
+
+MLP_POLICY = "mlp"
+"""A router network kind: SB3's MLP over the flattened observation (each slot position its own weights)."""
+SLOT_SHARED_POLICY = "slot_shared"
+"""A router network kind: one network every slot shares (:class:`policies.slot_policy.SlotSharedPolicy`)."""
+POLICY_KINDS: tuple[str, ...] = (MLP_POLICY, SLOT_SHARED_POLICY)
+"""The networks a router card may name (``policy``; a card naming none is an MLP)."""
 
 PLAIN_ENV: dict[str, Any] = {"routes": len(Route), "feature_codecs": [], "observe_route_bytes": False, "link": None,
                              "comm_cost": 0.0}
@@ -81,15 +89,19 @@ class RouterCard:
     training: dict[str, Any]
     results: dict[str, Any]
     env: dict[str, Any] = dataclasses.field(default_factory=lambda: dict(PLAIN_ENV))
+    policy: str = MLP_POLICY
 
     @classmethod
     def new(cls, slots: int, net_arch: tuple[int, ...], smoothing: bool, training: dict[str, Any],
-            results: dict[str, Any], env: dict[str, Any] | None = None, features: str = "basic") -> RouterCard:
+            results: dict[str, Any], env: dict[str, Any] | None = None, features: str = "basic",
+            policy: str = MLP_POLICY) -> RouterCard:
         """The card of a router trained now, on this hydra_env's feature set ``features``
         (:data:`~hydra_env.env.router_features.FEATURE_SETS`; ``env``: :func:`env_signature` of its
-        training env; None: today's plain env)."""
+        training env; None: today's plain env; ``policy``: its network, :data:`~policies.slot_policy.POLICY_KINDS`)."""
+        if policy not in POLICY_KINDS:
+            raise ValueError(f"RouterCard: policy must be one of {list(POLICY_KINDS)}; got {policy!r}")
         return cls(slots, tuple(net_arch), smoothing, FEATURE_SETS[features], EGO_FEATURES, training, results,
-                   dict(PLAIN_ENV) if env is None else dict(env))
+                   dict(PLAIN_ENV) if env is None else dict(env), policy)
 
     @property
     def features(self) -> str:
@@ -110,20 +122,35 @@ class RouterCard:
         plain = {"slots": self.slots, "net_arch": list(self.net_arch), "smoothing": self.smoothing,
                  "slot_features": list(self.slot_features), "ego_features": list(self.ego_features),
                  "training": self.training, "results": self.results}
+        if self.policy != MLP_POLICY:  # a card of SB3's MLP keeps today's fields (and digest)
+            plain["policy"] = self.policy
         return plain if self.env == PLAIN_ENV else {**plain, "env": self.env}
 
 
 def build_policy(slots: int, net_arch: tuple[int, ...], routes: int = len(Route), route_bytes: bool = False,
-                 features: str = "basic") -> Any:
-    """A fresh SB3 ``MultiInputActorCriticPolicy`` for the router's spaces (weights to be loaded)."""
+                 features: str = "basic", policy: str = MLP_POLICY) -> Any:
+    """A fresh SB3 policy for the router's spaces (weights to be loaded): ``MultiInputActorCriticPolicy``,
+    or with ``policy="slot_shared"`` the network every slot shares (:mod:`policies.slot_policy`)."""
     import torch
     from gymnasium import spaces
-    from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 
     view = RouterObservation(slots, 1, 1.0, routes, route_bytes, features)
     routes_and_alignment = np.r_[np.full(slots, routes), len(Alignment)]
-    return MultiInputActorCriticPolicy(view.space(), spaces.MultiDiscrete(routes_and_alignment),
-                                       lambda _: 0.0, net_arch=list(net_arch), activation_fn=torch.nn.Tanh)
+    return policy_class(policy)(view.space(), spaces.MultiDiscrete(routes_and_alignment),
+                                lambda _: 0.0, net_arch=list(net_arch), activation_fn=torch.nn.Tanh)
+
+
+def policy_class(kind: str) -> type:
+    """The SB3 policy class of a router network ``kind`` (:data:`POLICY_KINDS`)."""
+    if kind == MLP_POLICY:
+        from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+
+        return MultiInputActorCriticPolicy
+    if kind == SLOT_SHARED_POLICY:
+        from policies.slot_policy import SlotSharedPolicy
+
+        return SlotSharedPolicy
+    raise ValueError(f"router policy must be one of {list(POLICY_KINDS)}; got {kind!r}")
 
 
 class RouterCheckpointError(ZooError, ValueError):
@@ -219,13 +246,24 @@ def _parse_card(raw: dict[str, Any], path: Path) -> RouterCard:
                       _strs(_field(raw, "ego_features", (list,), path), "ego_features", path),
                       _field(raw, "training", (dict,), path) if "training" in raw else {},
                       _field(raw, "results", (dict,), path) if "results" in raw else {},
-                      _parse_env(raw, path))
+                      _parse_env(raw, path), _parse_policy(raw, path))
     if card.slot_features not in FEATURE_SETS.values() or card.ego_features != EGO_FEATURES:
         sets = " or ".join(str(list(c)) for c in FEATURE_SETS.values())
         raise RouterCheckpointError(f"router checkpoint {path} was trained on features {list(card.slot_features)} + "
                                     f"{list(card.ego_features)}; this hydra_env computes {sets} + "
                                     f"{list(EGO_FEATURES)}: retrain it (python -m policies.train_router)")
     return card
+
+
+def _parse_policy(raw: dict[str, Any], path: Path) -> str:
+    """The card's network kind (:data:`~policies.slot_policy.POLICY_KINDS`): SB3's MLP when it names none."""
+    if "policy" not in raw:
+        return MLP_POLICY
+    kind = _field(raw, "policy", (str,), path)
+    if kind not in POLICY_KINDS:
+        raise RouterCheckpointError(f"router checkpoint card field 'policy' must be one of {list(POLICY_KINDS)}; "
+                                    f"got {kind!r:.80}: {path}")
+    return kind
 
 
 def _parse_env(raw: dict[str, Any], path: Path) -> dict[str, Any]:
@@ -298,12 +336,13 @@ def load_checkpoint(path: str | Path = DEFAULT_CHECKPOINT) -> tuple[Any, RouterC
     if not isinstance(raw, dict):
         raise RouterCheckpointError(f"router checkpoint card must be a JSON object; got {type(raw).__name__}: {meta}")
     card = _parse_card(raw, meta)
-    policy = build_policy(card.slots, card.net_arch, card.routes, card.route_bytes, card.features)
+    policy = build_policy(card.slots, card.net_arch, card.routes, card.route_bytes, card.features, card.policy)
     state = _tensors(data, weights)
     try:
         check_state_dict(policy.state_dict(), state, weights, error=RouterCheckpointError)
     except RouterCheckpointError as exc:
-        raise RouterCheckpointError(f"router checkpoint {weights} does not fit a {card.slots}-slot router with "
+        kind = "" if card.policy == MLP_POLICY else f" ({card.policy})"
+        raise RouterCheckpointError(f"router checkpoint {weights} does not fit a {card.slots}-slot router{kind} with "
                                     f"net_arch {list(card.net_arch)}: {exc}") from None
     _check_digests(raw, data, meta, weights)
     policy.load_state_dict(state, strict=True)

@@ -43,7 +43,7 @@ from tqdm.auto import tqdm
 
 from hydra_env.cli.help import DefaultsHelpFormatter, flag_text, strip_rst
 from hydra_env.env.router_features import FEATURE_SETS
-from policies.learned_router import DEFAULT_CHECKPOINT, RouterCard, save_checkpoint
+from policies.learned_router import DEFAULT_CHECKPOINT, POLICY_KINDS, RouterCard, save_checkpoint
 
 __all__ = ["TrainRouterArgs", "evaluate_router", "main", "make_router_env", "train_router"]
 
@@ -73,6 +73,7 @@ class TrainRouterArgs:
     gae_lambda: float = 0.95  # GAE's lambda (bias-variance trade-off of the advantages)
     ent_coef: float = 0.01  # entropy bonus of the PPO loss
     net_arch: tuple[int, ...] = (64, 64)  # hidden layer widths of the policy and value MLPs
+    policy: str = "mlp"  # the router's network: "mlp" (SB3's MLP over the flattened observation, every slot position its own weights) or "slot_shared" (one network every slot shares: policies/slot_policy.py)
     seed: int = 0  # seed of PPO and of the envs
     threads: int = 1  # torch threads per env process
     cache_mb: float = 3000.0  # message cache per env (frames repeat across episodes)
@@ -237,7 +238,7 @@ def initial_weights(policy: Any, args: TrainRouterArgs) -> None:
     loaded, card = load_checkpoint(args.init_from)
     diffs = [f"{name} {theirs!r} (this run: {ours!r})" for name, theirs, ours in (
         ("slots", card.slots, args.slots), ("net_arch", card.net_arch, tuple(args.net_arch)),
-        ("features", card.features, args.features)) if theirs != ours]
+        ("policy", card.policy, args.policy), ("features", card.features, args.features)) if theirs != ours]
     if diffs:
         raise ValueError(f"init_from {args.init_from} does not fit this run: {'; '.join(diffs)}")
     _check_env(card, _env_config(args, args.pose_noises[0]), args.init_from)  # routes, codecs, link: as when played
@@ -257,6 +258,9 @@ def train_router(args: TrainRouterArgs, save: Callable[[Any, dict[str, Any]], No
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
 
+    from policies.learned_router import policy_class
+
+    policy = policy_class(args.policy)  # an unknown network is refused before any env starts
     torch.set_num_threads(args.threads)
     vec = _training_vec_env(args)
     vec.seed(args.seed)
@@ -265,7 +269,7 @@ def train_router(args: TrainRouterArgs, save: Callable[[Any, dict[str, Any]], No
     if args.resume and resume.exists():
         model = PPO.load(resume, env=vec, device="cpu")
     else:
-        model = PPO("MultiInputPolicy", vec, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
+        model = PPO(policy, vec, n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs,
                     learning_rate=args.learning_rate, gamma=args.gamma, gae_lambda=args.gae_lambda,
                     ent_coef=args.ent_coef, seed=args.seed, device="cpu", verbose=0,
                     policy_kwargs={"net_arch": list(args.net_arch), "activation_fn": torch.nn.Tanh})
@@ -380,6 +384,8 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument(flag, choices=("hydra", "sb3"), default=default, help=help_)
         elif f.name == "features":
             p.add_argument(flag, choices=tuple(FEATURE_SETS), default=default, help=help_)
+        elif f.name == "policy":
+            p.add_argument(flag, choices=POLICY_KINDS, default=default, help=help_)
         else:
             p.add_argument(flag, type=type(default), default=default, help=help_)
     return p
@@ -401,7 +407,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def save(model: Any, summary: dict[str, Any]) -> tuple[Path, Path]:
         card = RouterCard.new(args.slots, tuple(args.net_arch), args.smoothing, {"command": command, **fields},
-                              summary, env, args.features)
+                              summary, env, args.features, args.policy)
         return save_checkpoint(model.policy, card, args.out)
 
     model, summary = train_router(args, save)
