@@ -19,7 +19,10 @@ links, and the reward's price does not change what the router observes. A card w
 (``router-churn``) is today's 3-route router with no link. ``LearnedRouter.load(COMM_CHECKPOINT)``
 loads the shipped comm router ``policies/weights/router-comm``. A card's ``slot_features`` names
 its observation's columns: today's (``"basic"``) or with the ego-relative ones (``"relative"``,
-``train_router --features relative``); the router builds the view its card names.
+``train_router --features relative``); the router builds the view its card names. A card's
+``policy`` names its network: SB3's MLP over the flattened observation (a card naming none) or
+``"slot_shared"``, one network every slot shares (:mod:`policies.slot_policy`,
+``train_router --policy slot_shared``).
 """
 
 from __future__ import annotations

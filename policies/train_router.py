@@ -17,7 +17,8 @@ int8 sparse sparse@0.1 --comm-cost 0.01`` trains on an env whose routes include 
 observations carry each route's size and whose reward is AP less ``comm_cost`` per Mbit received
 (the shipped ``router-comm``: docs/results.md). Every ``save_every`` steps the run writes the
 checkpoint and an SB3 resume file (``<log>/resume.zip``); ``--resume`` continues from it up to
-``total_steps`` in all.
+``total_steps`` in all. ``--policy slot_shared`` trains one network that every slot shares
+(:mod:`policies.slot_policy`) instead of SB3's MLP, in which each slot position has weights of its own.
 """
 
 from __future__ import annotations
