@@ -55,7 +55,7 @@ COMM_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-comm"
 """The shipped router under links that cost (issue 29): ``router-comm.safetensors`` + ``.json``."""
 ATTACK_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "router-attack"
 """The shipped router trained with liars in the arrival mix and the misjudge cost (issue 31; the
-``"guard"`` view)."""
+``"guard"`` view, one network every slot shares: ``"policy": "slot_shared"``)."""
 
 MLP_POLICY = "mlp"
 """A router network kind: SB3's MLP over the flattened observation (each slot position its own weights)."""
@@ -437,7 +437,7 @@ class CommRouter(LearnedRouter):
 
 class GuardRouter(LearnedRouter):
     """The shipped router trained with attackers and the misjudge cost (``policies/weights/router-attack``,
-    issue 31): the ``"guard"`` view (plays on an env with ``observe_ray_evidence``); ``explain()["suspicion"]`` is its
+    issue 31; one network every slot shares): the ``"guard"`` view (plays on an env with ``observe_ray_evidence``); ``explain()["suspicion"]`` is its
     policy's probability of DROPping each collaborator, from which the bench draws its ROC."""
 
     name = "learned_guard"
