@@ -42,7 +42,7 @@ from hydra_env import EGO, Alignment, Route
 from hydra_env.env.router_features import EGO_FEATURES, FEATURE_SETS, RouterObservation
 from hydra_env.env.slots import SlotAssigner
 from hydra_env.perception.zoo import ZooError, card_sha256, check_state_dict, read_bytes, write_atomic
-from policies.base import check_flag, describe_value
+from policies.base import check_flag, check_number, describe_value
 
 __all__ = ["ATTACK_CHECKPOINT", "COMM_CHECKPOINT", "GuardRouter", "DEFAULT_CHECKPOINT", "MLP_POLICY", "PLAIN_ENV",
            "POLICY_KINDS", "SLOT_SHARED_POLICY", "CommRouter", "LearnedRouter", "RouterCard", "RouterCheckpointError",
@@ -438,12 +438,25 @@ class CommRouter(LearnedRouter):
 class GuardRouter(LearnedRouter):
     """The shipped router trained with attackers and the misjudge cost (``policies/weights/router-attack``,
     issue 31; one network every slot shares): the ``"guard"`` view (plays on an env with ``observe_ray_evidence``); ``explain()["suspicion"]`` is its
-    policy's probability of DROPping each collaborator, from which the bench draws its ROC."""
+    policy's probability of DROPping each collaborator, from which the bench draws its ROC.
+
+    ``drop_threshold``: None plays the policy's most likely routes (or samples them when not
+    ``deterministic``). A number ``t`` picks another operating point on that ROC, as the other
+    guards' thresholds do: a collaborator is DROPped exactly when its P(DROP) >= ``t``, and is
+    otherwise sent its most likely other route (a deterministic rule; the alignment stays the
+    policy's)."""
 
     name = "learned_guard"
 
-    def __init__(self, path: str | Path | None = None, deterministic: bool = True) -> None:
+    def __init__(self, path: str | Path | None = None, deterministic: bool = True,
+                 drop_threshold: float | None = None) -> None:
         super().__init__(ATTACK_CHECKPOINT if path is None else path, deterministic)
+        if drop_threshold is not None:
+            drop_threshold = check_number("GuardRouter", "drop_threshold", drop_threshold, 0.0, 1.0, low_open=True)
+            if not self.deterministic:
+                raise ValueError("GuardRouter: drop_threshold is a deterministic rule; it cannot be combined with "
+                                 "deterministic=False")
+        self.drop_threshold = drop_threshold
 
     def act(self, observations: Mapping[str, Any], infos: Mapping[str, Any]) -> dict[str, Any]:
         import torch
@@ -451,8 +464,13 @@ class GuardRouter(LearnedRouter):
         tensor, _ = self.policy.obs_to_tensor(self.observe(observations))
         with torch.no_grad():  # one forward pass gives the action and the DROP probabilities
             dist = self.policy.get_distribution(tensor)
-            action = dist.get_actions(deterministic=self.deterministic)
-        actions = self._env_actions(action.cpu().numpy().reshape(-1))
+            action = dist.get_actions(deterministic=self.deterministic).cpu().numpy().reshape(-1)
         drop = [float(d.probs[0, int(Route.DROP)]) for d in dist.distribution[:self.slots]]
+        if self.drop_threshold is not None:
+            for i, d in enumerate(dist.distribution[:self.slots]):
+                others = d.probs[0].clone()
+                others[int(Route.DROP)] = -1.0
+                action[i] = int(Route.DROP) if drop[i] >= self.drop_threshold else int(others.argmax())
+        actions = self._env_actions(action)
         self._last["suspicion"] = {a: drop[i] for i, a in enumerate(self.assigner.state.occupants) if a is not None}
         return actions

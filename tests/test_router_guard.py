@@ -267,3 +267,47 @@ def test_train_router_refuses_to_fine_tune_from_another_env() -> None:
     args = parse_args(["--init-from", str(COMM_CHECKPOINT)])  # router-comm: 7 codec routes; this run: 3, no link
     with pytest.raises(RouterEnvMismatch, match="routes 7 \\(env: 3\\)"):
         initial_weights(build_policy(4, (64, 64)), args)
+
+
+def test_guard_router_drops_at_its_threshold(tmp_path) -> None:  # noqa: ANN001
+    """``drop_threshold=t``: DROP exactly where P(DROP) >= t, else the most likely other route."""
+    import torch
+
+    import hydra_env
+    from hydra_env import Route
+    from policies.learned_router import GuardRouter, RouterCard, build_policy, save_checkpoint
+
+    torch.manual_seed(3)
+    policy = build_policy(3, (8,), features="guard")
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.uniform_(-1.0, 1.0)
+    save_checkpoint(policy, RouterCard.new(3, (8,), False, {"command": "test"}, {}, features="guard"), tmp_path / "g")
+    env = hydra_env.parallel_env("attack", dataset=TINY, observe_ray_evidence=True)
+    obs, infos = env.reset(seed=0)
+    plain = GuardRouter(tmp_path / "g")
+    plain.reset(env)
+    mode = plain.act(obs, infos)
+    suspicion = plain.explain()["suspicion"]
+    assert len(set(suspicion.values())) == 3
+    twin = GuardRouter(tmp_path / "g")  # a fresh router's view of the frame: what each act below sees
+    twin.reset(env)
+    with torch.no_grad():
+        dist = policy.get_distribution(policy.obs_to_tensor(twin.observe(obs))[0]).distribution
+    slot = {a: i for i, a in enumerate(twin.assigner.state.occupants) if a is not None}
+    for t in sorted(suspicion.values()):  # each agent's own P(DROP) as the threshold: it and those above DROP
+        router = GuardRouter(tmp_path / "g", drop_threshold=t)
+        router.reset(env)
+        actions = router.act(obs, infos)
+        assert router.explain()["suspicion"] == suspicion
+        for agent, p in suspicion.items():
+            probs = dist[slot[agent]].probs[0].numpy()
+            other = max((r for r in range(len(probs)) if r != int(Route.DROP)), key=lambda r: probs[r])
+            assert actions[agent] == (int(Route.DROP) if p >= t else other)
+        assert np.array_equal(actions["ego"], mode["ego"])  # the alignment stays the policy's
+    assert sum(v == int(Route.DROP) for k, v in actions.items() if k != "ego") >= 1
+    for bad in (0.0, 1.5, True, "0.3", float("nan")):
+        with pytest.raises(ValueError, match="GuardRouter: drop_threshold must be a finite number in"):
+            GuardRouter(tmp_path / "g", drop_threshold=bad)
+    with pytest.raises(ValueError, match="cannot be combined with deterministic=False"):
+        GuardRouter(tmp_path / "g", deterministic=False, drop_threshold=0.3)
