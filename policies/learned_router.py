@@ -100,7 +100,7 @@ class RouterCard:
             policy: str = MLP_POLICY) -> RouterCard:
         """The card of a router trained now, on this hydra_env's feature set ``features``
         (:data:`~hydra_env.env.router_features.FEATURE_SETS`; ``env``: :func:`env_signature` of its
-        training env; None: today's plain env; ``policy``: its network, :data:`~policies.slot_policy.POLICY_KINDS`)."""
+        training env; None: today's plain env; ``policy``: its network, one of :data:`POLICY_KINDS`)."""
         if policy not in POLICY_KINDS:
             raise ValueError(f"RouterCard: policy must be one of {list(POLICY_KINDS)}; got {policy!r}")
         return cls(slots, tuple(net_arch), smoothing, FEATURE_SETS[features], EGO_FEATURES, training, results,
@@ -259,7 +259,7 @@ def _parse_card(raw: dict[str, Any], path: Path) -> RouterCard:
 
 
 def _parse_policy(raw: dict[str, Any], path: Path) -> str:
-    """The card's network kind (:data:`~policies.slot_policy.POLICY_KINDS`): SB3's MLP when it names none."""
+    """The card's network kind (one of :data:`POLICY_KINDS`): SB3's MLP when it names none."""
     if "policy" not in raw:
         return MLP_POLICY
     kind = _field(raw, "policy", (str,), path)
