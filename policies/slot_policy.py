@@ -119,14 +119,18 @@ class SlotSharedLayers(nn.Module):
         return rows, _pool_weights(rows[:, :, self.present_column])
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.forward_actor(features), self.forward_critic(features)
+        rows = self._rows(features)  # once for both heads (PPO's training pass asks for both)
+        return self._actor(*rows), self.value_net(*rows)[1]
 
     def forward_actor(self, features: torch.Tensor) -> torch.Tensor:
-        per_slot, pooled = self.policy_net(*self._rows(features))
-        return torch.cat([per_slot.reshape(len(per_slot), -1), pooled], dim=1)
+        return self._actor(*self._rows(features))
 
     def forward_critic(self, features: torch.Tensor) -> torch.Tensor:
         return self.value_net(*self._rows(features))[1]
+
+    def _actor(self, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        per_slot, pooled = self.policy_net(rows, weights)
+        return torch.cat([per_slot.reshape(len(per_slot), -1), pooled], dim=1)
 
 
 class SlotActionHead(nn.Module):
