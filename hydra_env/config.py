@@ -396,9 +396,9 @@ class EnvConfig:
     occupancy_filter: float | None = None
     """A defense beyond the paper (issue 31): after stage 2, drop every final box that none of the ego's
     own points hit although its rays crossed the box's footprint at body height at least this many
-    samples per 0.5 m cell (:func:`hydra_env.collab.occupancy.free_space_conflicts`; 150 separates
-    spoofed ghosts from honest boxes on held-out worlds, ``docs/attacks.md``): a box the ego saw
-    through cannot be there. ``None`` (default): off, today's fusion."""
+    samples per 0.5 m cell (:func:`hydra_env.collab.occupancy.free_space_conflicts`; the bench's
+    ``occupancy_filter`` plays :data:`hydra_env.collab.occupancy.BOX_FILTER_DENSITY`, ``docs/attacks.md``):
+    a box the ego saw through cannot be there. ``None`` (default): off, today's fusion."""
     pose_check: float | None = None
     """A defense beyond the paper (issue 31): before stage 1, the paper's AG-PGO without the prior
     (the claimed accuracy is not trusted; :data:`hydra_env.env.suspicion.POSE_CHECK`'s wide first gate)

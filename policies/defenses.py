@@ -27,7 +27,7 @@ each defense's ROC; a DROP is the decision at its threshold.
   ``suspicion``: the larger of the shift / ``max_shift`` and the turn / ``max_turn`` (0 without
   enough matches to align).
 * :class:`AttackOracle` (``oracle_guard``): privileged, the bound of every DROP-based defense: HyDRA
-  with exactly the true attackers DROPped.
+  with exactly the true attackers DROPped; ``oracle_fuse`` the same with their maps fused instead.
 """
 
 from __future__ import annotations
@@ -206,12 +206,25 @@ class PoseGuard(_ScoringGuard):
 
 
 class AttackOracle(HyDRA):
-    """Privileged, a bound and not a defense: HyDRA's routes with every true attacker DROPped (read
-    from the env's churn state, which no observation carries). What a perfect DROP-based detector
-    gets back: where it stays below the attack-free AP, the loss was the liar's honest contribution
-    (an H_P's intermediate gain), which no defense that refuses the liar's message can recover."""
+    """Privileged, a bound and not a defense: HyDRA's routes with every true attacker given ``route``
+    (read from the env's churn state, which no observation carries).
+
+    ``route="drop"`` (``oracle_guard``): what a perfect DROP-based detector gets back. Where it stays
+    below the attack-free AP, the loss was the liar's honest contribution (an H_P's intermediate
+    gain), which no defense that refuses the liar's message can recover. ``route="late"`` /
+    ``"intermediate"`` (``oracle_fuse``): the liar's boxes or its map fused, whatever it sends; with
+    the ``"drop"`` bound, the best any routing of the liar can do (``docs/attacks.md``)."""
 
     name = "oracle_guard"
+
+    ROUTES = {"drop": Route.DROP, "late": Route.LATE, "intermediate": Route.INTERMEDIATE}
+    """The routes ``route`` names."""
+
+    def __init__(self, route: str = "drop", **hydra: Any) -> None:
+        if not isinstance(route, str) or route not in self.ROUTES:
+            raise ValueError(f"AttackOracle: route must be one of {sorted(self.ROUTES)}; got {route!r}")
+        super().__init__(**hydra)
+        self._liar_route = self.ROUTES[route]
 
     def reset(self, env: Any) -> None:
         super().reset(env)
@@ -220,4 +233,4 @@ class AttackOracle(HyDRA):
     def route(self, agent: str, observation: Mapping[str, Any]) -> Route:
         route = super().route(agent, observation)
         stay = self._env.churn.live.get(agent)
-        return Route.DROP if stay is not None and stay.attack is not None else route
+        return self._liar_route if stay is not None and stay.attack is not None else route

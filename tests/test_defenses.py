@@ -3,6 +3,8 @@ the env left as it was by the consensus' test fusions, and the bench's detection
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -233,17 +235,30 @@ def test_pose_guard_measures_a_reported_pose_against_the_boxes() -> None:
 
 
 def test_occupancy_filter_removes_the_spoofed_ghost() -> None:
-    def final_near_ghost(threshold: float | None) -> tuple[int, int]:
-        env = hydra_env.parallel_env("attack", dataset=WORLD, churn=attack_churn("spoof"), occupancy_filter=threshold)
+    from hydra_env.bench.policy_strings import parse_policy
+    from hydra_env.collab.occupancy import BOX_FILTER_DENSITY
+
+    def final_near_ghost(threshold: float | None, far: bool = False) -> tuple[int, int, float]:
+        churn = attack_churn("spoof")
+        if far:  # a ghost 28 m ahead, where few of the ego's rays cross it at body height
+            churn = replace(churn, initial=(replace(churn.initial[0], attack=replace(churn.initial[0].attack,
+                                                                                     ghost_distance=(28.0, 28.0))),
+                                            *churn.initial[1:]))
+        env = hydra_env.parallel_env("attack", dataset=WORLD, churn=churn, occupancy_filter=threshold)
         obs, infos = env.reset(seed=0)
         liar = next(a for a in env.agents if a != EGO and infos[a]["truth"]["attack"])
         env.step({EGO: np.array([0, 0]), **{a: 1 for a in env.agents if a != EGO}})  # everyone LATE
-        ghost = np.array([env.churn.live[liar].attack.ghost_distance, 0.0])
+        distance = env.churn.live[liar].attack.ghost_distance
         final = env.last.final.boxes
-        return int((np.hypot(*(final[:, :2] - ghost).T) < 1.0).sum()), len(final)
+        return int((np.hypot(*(final[:, :2] - np.array([distance, 0.0])).T) < 1.0).sum()), len(final), distance
 
-    (kept, n_off), (gone, n_on) = final_near_ghost(None), final_near_ghost(150.0)
+    (kept, n_off, _), (gone, n_on, _) = final_near_ghost(None), final_near_ghost(BOX_FILTER_DENSITY)
     assert kept == 1 and gone == 0 and n_on < n_off
+    (far_kept, _, distance), (far_150, _, _), (far_gone, _, _) = (final_near_ghost(t, far=True)
+                                                                  for t in (None, 150.0, BOX_FILTER_DENSITY))
+    assert distance == 28.0 and far_kept == 1 and far_150 == 1 and far_gone == 0  # 150 lets a far ghost through
+    assert dict(parse_policy("occupancy_filter").env) == {"occupancy_filter": BOX_FILTER_DENSITY}
+    assert dict(parse_policy("repair").env) == {"pose_check": 1.5, "occupancy_filter": BOX_FILTER_DENSITY}
     with pytest.raises(ValueError, match="EnvConfig.occupancy_filter"):
         make_config("latent", occupancy_filter=-1.0)
 
@@ -252,15 +267,27 @@ def test_attack_oracle_drops_exactly_the_true_attacker() -> None:
     from policies.defenses import AttackOracle
     from policies.hydra import HyDRA
 
-    env = hydra_env.parallel_env("attack", dataset=WORLD, churn=attack_churn("pose"))
+    env = hydra_env.parallel_env("attack", dataset=WORLD, churn=attack_churn("spoof"))
     obs, infos = env.reset(seed=2)
-    oracle, hydra = AttackOracle(), HyDRA()
-    oracle.reset(env)
+    hydra = HyDRA()
     hydra.reset(env)
     liar = next(a for a in env.agents if a != EGO and infos[a]["truth"]["attack"])
-    got, plain = oracle.act(obs, infos), hydra.act(obs, infos)
-    assert got[liar] == 0 and plain[liar] != 0
-    assert all(np.array_equal(got[a], plain[a]) for a in env.agents if a != liar)  # HyDRA's routes for the honest
+    plain = hydra.act(obs, infos)
+    assert plain[liar] == 1  # HyDRA's classifier sends the spoofer LATE
+    for route, code in (("drop", 0), ("late", 1), ("intermediate", 2)):
+        oracle = AttackOracle(route=route)
+        oracle.reset(env)
+        got = oracle.act(obs, infos)
+        assert got[liar] == code
+        assert all(np.array_equal(got[a], plain[a]) for a in env.agents if a != liar)  # HyDRA's routes for the honest
+    for bad in ("DROP", "fuse", 2, None):
+        with pytest.raises(ValueError, match="AttackOracle: route must be one of"):
+            AttackOracle(route=bad)
+    from hydra_env.bench.policy_strings import parse_policy
+
+    fuse = parse_policy("oracle_fuse")
+    assert (fuse.target, fuse.kwargs) == ("policies.defenses:AttackOracle", {"route": "intermediate"})
+    assert fuse.build()._liar_route == 2 and parse_policy("oracle_guard").build()._liar_route == 0
 
 
 def test_pose_check_fuses_the_pose_liar_where_its_boxes_say() -> None:

@@ -40,6 +40,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from hydra_env.collab.occupancy import BOX_FILTER_DENSITY
 from hydra_env.core.plugins import TARGET, installed, trusted
 from hydra_env.core.plugins import check_allow_modules as _check_allow_modules
 
@@ -77,9 +78,11 @@ POLICIES: dict[str, tuple[str, dict[str, Any]]] = {
     "occupancy_guard": ("policies.defenses:OccupancyGuard", {}),
     "pose_guard": ("policies.defenses:PoseGuard", {}),
     "oracle_guard": ("policies.defenses:AttackOracle", {}),
+    "oracle_fuse": ("policies.defenses:AttackOracle", {"route": "intermediate"}),
     "pose_repair": ("policies.hydra:HyDRA", {}),
     "learned_guard": ("policies.learned_router:GuardRouter", {}),
     "occupancy_filter": ("policies.hydra:HyDRA", {}),
+    "repair": ("policies.hydra:HyDRA", {}),
 }
 """Built-in policies. ``hydra_noalign`` / ``late_agpgo`` are the ablation's classifier/AG-PGO cells, and
 ``intermediate`` / ``intermediate_agpgo`` its other reading of "no classifier" (everyone INTERMEDIATE);
@@ -94,10 +97,12 @@ and ``learned_codec`` / ``learned_codec_8`` (through ``learned@4`` / ``learned@8
 ``softap_guard``, ``consensus``, ``occupancy_guard`` and ``pose_guard`` are the defenses against lying
 collaborators (``policies/defenses.py``, ``--experiment attack``); ``occupancy_guard`` plays with the
 ego's ray evidence observed, ``occupancy_filter`` is HyDRA with the env's box-level occupancy filter
-on (``EnvConfig.occupancy_filter``; :data:`POLICY_ENVS`). ``oracle_guard`` is privileged like ``oracle``:
-HyDRA with the true attackers DROPped, the bound of every DROP-based defense. ``pose_repair`` is HyDRA
+on (``EnvConfig.occupancy_filter`` at ``collab.occupancy.BOX_FILTER_DENSITY``; :data:`POLICY_ENVS`). ``oracle_guard`` is privileged like ``oracle``:
+HyDRA with the true attackers DROPped, the bound of every DROP-based defense; ``oracle_fuse`` fuses
+their maps instead (INTERMEDIATE whatever HyDRA's classifier says), the bound of keeping them. ``pose_repair`` is HyDRA
 with the env's pose check on (``EnvConfig.pose_check``: a collaborator whose boxes contradict its
-report is fused where they say). ``learned_guard`` is the
+report is fused where they say). ``repair`` is HyDRA with both, the pose check and the box filter:
+it DROPs no one and mends what it can. ``learned_guard`` is the
 PPO router trained with liars in the arrival mix and a misjudge cost in its reward
 (``policies/weights/router-attack``, the ``"guard"`` view with the ego's ray evidence)."""
 
@@ -116,8 +121,9 @@ POLICY_ENVS: dict[str, dict[str, Any]] = {
     "e2e": {"ego_model": E2E_MODEL, "feature_aligners": E2E_ALIGNERS},
     "occupancy_guard": {"observe_ray_evidence": True},
     "learned_guard": {"observe_ray_evidence": True},
-    "occupancy_filter": {"occupancy_filter": 150.0},
+    "occupancy_filter": {"occupancy_filter": BOX_FILTER_DENSITY},
     "pose_repair": {"pose_check": 1.5},
+    "repair": {"pose_check": 1.5, "occupancy_filter": BOX_FILTER_DENSITY},
 }
 """EnvConfig fields a built-in policy is played under (the bench builds one env per distinct set):
 ``heal`` is everyone INTERMEDIATE with HEAL's aligners, ``hydra_heal`` HyDRA's routing with them

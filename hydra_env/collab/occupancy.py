@@ -29,6 +29,14 @@ EVIDENCE_CELL = 0.5
 BODY_BAND = (0.3, 1.4)
 """Heights (metres above the ground) at which a ray would have hit a car or a pedestrian."""
 
+BOX_FILTER_DENSITY = 5.0
+"""The ``occupancy_filter`` defense's threshold (``EnvConfig.occupancy_filter``, ray samples per cell
+that crossed a final box none of the ego's points hit). Set on the threshold worlds 9100-9102 at
+sigma 0.4 from box counts, before any bench or held-out run: it removes 54 of 60 spoofed ghosts and
+4 of 1370 boxes within 2 m of an object (attack-free: 2 of 1353). A ghost 5-30 m ahead is crossed by
+few rays at body height (6-11 samples per cell beyond 25 m), so the guard's 150 (a DROP decision
+on a collaborator's worst box) kept 42 of them (``docs/attacks.md``)."""
+
 RayEvidence = tuple[np.ndarray, np.ndarray]
 """``(passes, hits)``: two ``(n, n)`` int32 grids, row ``iy`` and column ``ix`` of the cell."""
 
