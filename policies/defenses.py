@@ -33,6 +33,7 @@ each defense's ROC; a DROP is the decision at its threshold.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -211,13 +212,14 @@ class AttackOracle(HyDRA):
 
     ``route="drop"`` (``oracle_guard``): what a perfect DROP-based detector gets back. Where it stays
     below the attack-free AP, the loss was the liar's honest contribution (an H_P's intermediate
-    gain), which no defense that refuses the liar's message can recover. ``route="late"`` /
-    ``"intermediate"`` (``oracle_fuse``): the liar's boxes or its map fused, whatever it sends; with
-    the ``"drop"`` bound, the best any routing of the liar can do (``docs/attacks.md``)."""
+    gain), which no defense that refuses the liar's message can recover. ``route="late"``: its boxes
+    fused, whatever it sends; ``"intermediate"`` (``oracle_fuse``): its map. With the ``"drop"``
+    bound, the best any routing of the liar can do (``docs/attacks.md``)."""
 
     name = "oracle_guard"
 
-    ROUTES = {"drop": Route.DROP, "late": Route.LATE, "intermediate": Route.INTERMEDIATE}
+    ROUTES: Mapping[str, Route] = MappingProxyType({"drop": Route.DROP, "late": Route.LATE,
+                                                    "intermediate": Route.INTERMEDIATE})
     """The routes ``route`` names."""
 
     def __init__(self, route: str = "drop", **hydra: Any) -> None:

@@ -97,13 +97,14 @@ and ``learned_codec`` / ``learned_codec_8`` (through ``learned@4`` / ``learned@8
 ``softap_guard``, ``consensus``, ``occupancy_guard`` and ``pose_guard`` are the defenses against lying
 collaborators (``policies/defenses.py``, ``--experiment attack``); ``occupancy_guard`` plays with the
 ego's ray evidence observed, ``occupancy_filter`` is HyDRA with the env's box-level occupancy filter
-on (``EnvConfig.occupancy_filter`` at ``collab.occupancy.BOX_FILTER_DENSITY``; :data:`POLICY_ENVS`). ``oracle_guard`` is privileged like ``oracle``:
-HyDRA with the true attackers DROPped, the bound of every DROP-based defense; ``oracle_fuse`` fuses
-their maps instead (INTERMEDIATE whatever HyDRA's classifier says), the bound of keeping them. ``pose_repair`` is HyDRA
-with the env's pose check on (``EnvConfig.pose_check``: a collaborator whose boxes contradict its
-report is fused where they say). ``repair`` is HyDRA with both, the pose check and the box filter:
-it DROPs no one and mends what it can. ``learned_guard`` is the
-PPO router trained with liars in the arrival mix and a misjudge cost in its reward
+on (``EnvConfig.occupancy_filter`` at ``collab.occupancy.BOX_FILTER_DENSITY``; :data:`POLICY_ENVS`).
+``oracle_guard`` is privileged like ``oracle``: HyDRA with the true attackers DROPped, the bound of
+every DROP-based defense; ``oracle_fuse`` fuses their maps instead (INTERMEDIATE whatever HyDRA's
+classifier says), the bound of keeping them. ``pose_repair`` is HyDRA with the env's pose check on
+(``EnvConfig.pose_check``: a collaborator whose boxes contradict its report is fused where they
+say). ``repair`` is HyDRA with both, the pose check and the box filter: it DROPs no one and mends
+what it can. ``learned_guard`` is the PPO router trained with liars in the arrival mix and a
+misjudge cost in its reward
 (``policies/weights/router-attack``, the ``"guard"`` view with the ego's ray evidence)."""
 
 HEAL_ALIGNERS: tuple[str, ...] = ("heal-pp-d0-s7", "heal-pp-d1-s1", "heal-pp-d2-s2", "heal-second-d0-s3",
