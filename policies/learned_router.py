@@ -442,9 +442,11 @@ class GuardRouter(LearnedRouter):
 
     ``drop_threshold``: None plays the policy's most likely routes (or samples them when not
     ``deterministic``). A number ``t`` picks another operating point on that ROC, as the other
-    guards' thresholds do: a collaborator is DROPped exactly when its P(DROP) >= ``t``, and is
-    otherwise sent its most likely other route (a deterministic rule; the alignment stays the
-    policy's)."""
+    guards' thresholds do: a collaborator is DROPped exactly when its P(DROP) >= ``t``. Below ``t``
+    it is sent its most likely route other than DROP, but LATE where DROP was its most likely route:
+    the map of a collaborator the policy suspects most is never fused (on held-out worlds, one
+    perturber frame fused at feature level cost 0.015 AP, ``docs/attacks.md``). A deterministic rule;
+    the alignment stays the policy's."""
 
     name = "learned_guard"
 
@@ -470,7 +472,12 @@ class GuardRouter(LearnedRouter):
             for i, d in enumerate(dist.distribution[:self.slots]):
                 others = d.probs[0].clone()
                 others[int(Route.DROP)] = -1.0
-                action[i] = int(Route.DROP) if drop[i] >= self.drop_threshold else int(others.argmax())
+                if drop[i] >= self.drop_threshold:
+                    action[i] = int(Route.DROP)
+                elif int(d.probs[0].argmax()) == int(Route.DROP):  # a suspect under t: its boxes only
+                    action[i] = int(Route.LATE)
+                else:
+                    action[i] = int(others.argmax())
         actions = self._env_actions(action)
         self._last["suspicion"] = {a: drop[i] for i, a in enumerate(self.assigner.state.occupants) if a is not None}
         return actions

@@ -270,7 +270,8 @@ def test_train_router_refuses_to_fine_tune_from_another_env() -> None:
 
 
 def test_guard_router_drops_at_its_threshold(tmp_path) -> None:  # noqa: ANN001
-    """``drop_threshold=t``: DROP exactly where P(DROP) >= t, else the most likely other route."""
+    """``drop_threshold=t``: DROP exactly where P(DROP) >= t, else the most likely other route, but LATE
+    where DROP was the most likely one (a suspect's map is never fused)."""
     import torch
 
     import hydra_env
@@ -303,9 +304,25 @@ def test_guard_router_drops_at_its_threshold(tmp_path) -> None:  # noqa: ANN001
         for agent, p in suspicion.items():
             probs = dist[slot[agent]].probs[0].numpy()
             other = max((r for r in range(len(probs)) if r != int(Route.DROP)), key=lambda r: probs[r])
+            if int(probs.argmax()) == int(Route.DROP):
+                other = int(Route.LATE)
             assert actions[agent] == (int(Route.DROP) if p >= t else other)
         assert np.array_equal(actions["ego"], mode["ego"])  # the alignment stays the policy's
     assert sum(v == int(Route.DROP) for k, v in actions.items() if k != "ego") >= 1
+    # By hand: every slot's route logits DROP 1.0, LATE 0.0, INTERMEDIATE 0.5 -> P 0.506, 0.186, 0.307.
+    # Under t = 0.6 the suspect goes LATE, not to its second most likely route (its map is not fused).
+    with torch.no_grad():
+        head = policy.action_net
+        head.weight.zero_()
+        head.bias.zero_()
+        head.bias[:3 * 3] = torch.tensor([1.0, 0.0, 0.5]).repeat(3)
+    save_checkpoint(policy, RouterCard.new(3, (8,), False, {"command": "test"}, {}, features="guard"), tmp_path / "s")
+    for t, want in ((0.6, int(Route.LATE)), (0.5, int(Route.DROP))):
+        router = GuardRouter(tmp_path / "s", drop_threshold=t)
+        router.reset(env)
+        got = router.act(obs, infos)
+        assert all(v == want for k, v in got.items() if k != "ego"), (t, got)
+        assert all(abs(p - 0.5064) < 1e-3 for p in router.explain()["suspicion"].values())
     for bad in (0.0, 1.5, True, "0.3", float("nan")):
         with pytest.raises(ValueError, match="GuardRouter: drop_threshold must be a finite number in"):
             GuardRouter(tmp_path / "g", drop_threshold=bad)
