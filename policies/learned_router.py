@@ -468,16 +468,11 @@ class GuardRouter(LearnedRouter):
             dist = self.policy.get_distribution(tensor)
             action = dist.get_actions(deterministic=self.deterministic).cpu().numpy().reshape(-1)
         drop = [float(d.probs[0, int(Route.DROP)]) for d in dist.distribution[:self.slots]]
-        if self.drop_threshold is not None:
-            for i, d in enumerate(dist.distribution[:self.slots]):
-                others = d.probs[0].clone()
-                others[int(Route.DROP)] = -1.0
-                if drop[i] >= self.drop_threshold:
-                    action[i] = int(Route.DROP)
-                elif int(d.probs[0].argmax()) == int(Route.DROP):  # a suspect under t: its boxes only
-                    action[i] = int(Route.LATE)
-                else:
-                    action[i] = int(others.argmax())
+        if self.drop_threshold is not None:  # deterministic: action holds each slot's most likely route
+            routes = action[:self.slots]
+            suspect = routes == int(Route.DROP)  # a suspect under t gets its boxes only, never its map
+            action[:self.slots] = np.where(np.asarray(drop) >= self.drop_threshold, int(Route.DROP),
+                                           np.where(suspect, int(Route.LATE), routes))
         actions = self._env_actions(action)
         self._last["suspicion"] = {a: drop[i] for i, a in enumerate(self.assigner.state.occupants) if a is not None}
         return actions

@@ -116,15 +116,18 @@ E2E_MODEL = "e2e-pp-d0-s0"
 E2E_ALIGNERS: tuple[str, ...] = tuple("e2e-" + a.removeprefix("heal-") for a in HEAL_ALIGNERS)
 """The E2E baseline's per-kind aligners (``hydra-env train-e2e``), trained with :data:`E2E_MODEL`."""
 
+_BOX_FILTER = {"occupancy_filter": BOX_FILTER_DENSITY}
+_POSE_CHECK = {"pose_check": 1.5}
+
 POLICY_ENVS: dict[str, dict[str, Any]] = {
     "heal": {"feature_aligners": HEAL_ALIGNERS},
     "hydra_heal": {"feature_aligners": HEAL_ALIGNERS},
     "e2e": {"ego_model": E2E_MODEL, "feature_aligners": E2E_ALIGNERS},
     "occupancy_guard": {"observe_ray_evidence": True},
     "learned_guard": {"observe_ray_evidence": True},
-    "occupancy_filter": {"occupancy_filter": BOX_FILTER_DENSITY},
-    "pose_repair": {"pose_check": 1.5},
-    "repair": {"pose_check": 1.5, "occupancy_filter": BOX_FILTER_DENSITY},
+    "occupancy_filter": _BOX_FILTER,
+    "pose_repair": _POSE_CHECK,
+    "repair": {**_POSE_CHECK, **_BOX_FILTER},
 }
 """EnvConfig fields a built-in policy is played under (the bench builds one env per distinct set):
 ``heal`` is everyone INTERMEDIATE with HEAL's aligners, ``hydra_heal`` HyDRA's routing with them
